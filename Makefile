@@ -1,0 +1,20 @@
+# Setup, tests and the main job. `make setup` needs only python3 (>= 3.10) and pip.
+VENV ?= .venv
+PYTHON := $(VENV)/bin/python
+
+.PHONY: setup test test-slow lint
+
+setup:
+	python3 -m venv $(VENV)
+	$(PYTHON) -m pip install --upgrade pip
+	$(PYTHON) -m pip install torch==2.13.0
+	$(PYTHON) -m pip install -e '.[dev]'
+
+test:
+	$(PYTHON) -m pytest -q
+
+test-slow:
+	$(PYTHON) -m pytest -q -m slow
+
+lint:
+	$(PYTHON) -m ruff check pipeline modules recipes tests

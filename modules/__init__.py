@@ -1,0 +1,1 @@
+"""Models and losses of oprl; depends on torch, tensordict and torchrl only."""

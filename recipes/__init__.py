@@ -1,0 +1,1 @@
+"""Runnable experiments: each module is a script with a typed config and ``--help``."""

@@ -1,0 +1,225 @@
+"""DQN on dm_control cart-pole swing-up with discretised actions: the value-based baseline.
+
+TorchRL's own pieces, wired by the shared pipeline: ``DQNLoss`` (double DQN, Huber loss,
+target network copied every ``target_update_interval`` updates), a ``Collector`` with an
+epsilon-greedy ``QValueActor``, and a uniform ``TensorDictReplayBuffer``. The continuous force
+of ``dmc:cartpole/swingup`` is discretised into ``num_actions`` evenly spaced values, and each
+action is repeated ``frame_skip`` physics steps (dm_control sums the rewards, so the return is
+still out of 1000). Every ``eval_every`` frames the greedy policy is evaluated on
+``eval_episodes`` episodes from fixed initial states and a checkpoint is written.
+
+Run ``python -m recipes.dqn_cartpole --help`` for every option; ``--preset smoke`` runs in
+well under a minute.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import pandas as pd
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import CSVLogger, plot_learning_curves, progress
+from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.dqn_cartpole"
+EVAL_SEED_OFFSET = 1_000_003
+SEGMENT_SEED_STRIDE = 7_919
+EVAL_MAX_STEPS = 10_000  # a cap only: dm_control ends its episodes after 1000 physics steps
+
+
+@dataclass(frozen=True)
+class DQNCartpoleConfig(RecipeConfig):
+    env: str = param("dmc:cartpole/swingup", "Environment name (see pipeline.envs).")
+    num_actions: int = param(5, "Evenly spaced force values, endpoints included.")
+    frame_skip: int = param(4, "Physics steps per action (rewards are summed).")
+    num_frames: int = param(100_000, "Environment decisions collected in total.")
+    frames_per_batch: int = param(10, "Decisions per collector batch.")
+    updates_per_batch: int = param(10, "Gradient updates after each collector batch.")
+    init_random_frames: int = param(5_000, "Decisions taken uniformly at random first.")
+    buffer_size: int = param(100_000, "Replay buffer capacity (transitions).")
+    batch_size: int = param(256, "Transitions per gradient update.")
+    hidden_sizes: tuple[int, ...] = param((256, 256), "Hidden layer widths of the Q-network.")
+    lr: float = param(5e-4, "Adam learning rate.")
+    gamma: float = param(0.99, "Discount factor.")
+    double_dqn: bool = param(True, "Select the target action with the online network.")
+    target_update_interval: int = param(500, "Gradient updates between target-network copies.")
+    max_grad_norm: float = param(10.0, "Gradient-norm clipping threshold.")
+    eps_init: float = param(1.0, "Initial epsilon of the epsilon-greedy behaviour policy.")
+    eps_end: float = param(0.05, "Final epsilon.")
+    eps_decay_frames: int = param(50_000, "Decisions over which epsilon decays linearly.")
+    eval_every: int = param(10_000, "Decisions between evaluations and checkpoints.")
+    eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
+
+    def validate(self) -> None:
+        require(self.num_actions >= 2, f"num_actions must be >= 2, got {self.num_actions}")
+        for name in ("frame_skip", "num_frames", "frames_per_batch",
+                     "updates_per_batch", "buffer_size", "batch_size", "target_update_interval",
+                     "eps_decay_frames", "eval_every", "eval_episodes"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
+        require(all(h >= 1 for h in self.hidden_sizes), "hidden_sizes must be positive")
+        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        require(self.max_grad_norm > 0, "max_grad_norm must be > 0")
+        require(0 <= self.eps_end <= self.eps_init <= 1,
+                f"need 0 <= eps_end <= eps_init <= 1, got {self.eps_end}, {self.eps_init}")
+        require(self.eval_every % self.frames_per_batch == 0,
+                f"eval_every ({self.eval_every}) must be a multiple of frames_per_batch "
+                f"({self.frames_per_batch})")
+        require(self.num_frames % self.eval_every == 0,
+                f"num_frames ({self.num_frames}) must be a multiple of eval_every "
+                f"({self.eval_every})")
+        require(self.batch_size <= self.buffer_size, "batch_size must be <= buffer_size")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(num_frames=2_000, init_random_frames=500, buffer_size=2_000, batch_size=32,
+                  hidden_sizes=(64, 64), updates_per_batch=2, eps_decay_frames=1_000,
+                  eval_every=1_000, eval_episodes=1, target_update_interval=100),
+    "default": {},
+    "paper": dict(num_frames=300_000, eps_decay_frames=100_000, eval_every=20_000,
+                  eval_episodes=10),
+}
+
+
+def build_agent(config: DQNCartpoleConfig, env) -> tuple[DQNLoss, TensorDictSequential]:
+    """The DQN loss (online and target Q-networks) and the epsilon-greedy behaviour policy."""
+    num_actions = env.action_spec.shape[-1]
+    q_net = MLP(out_features=num_actions, num_cells=list(config.hidden_sizes),
+                activation_class=torch.nn.ReLU)
+    actor = QValueActor(q_net, in_keys=["observation"], spec=env.action_spec)
+    actor(env.reset())
+    loss = DQNLoss(actor, loss_function="smooth_l1", delay_value=True,
+                   double_dqn=config.double_dqn, action_space=env.action_spec)
+    loss.make_value_estimator(gamma=config.gamma)
+    explore = EGreedyModule(env.action_spec, eps_init=config.eps_init, eps_end=config.eps_end,
+                            annealing_num_steps=config.eps_decay_frames)
+    return loss, TensorDictSequential(actor, explore)
+
+
+def train(config: DQNCartpoleConfig, run: Run) -> pd.DataFrame:
+    """Train, evaluate, log and checkpoint; return the metrics table."""
+    out = prepare_run_dir(run, RECIPE)
+    seed_everything(config.seed)
+    env = make_env(config.env, seed=config.seed, discrete_actions=config.num_actions,
+                   frame_skip=config.frame_skip)
+    eval_env = make_env(config.env, discrete_actions=config.num_actions,
+                        frame_skip=config.frame_skip)
+    loss, policy = build_agent(config, env)
+    explore = policy[-1]
+    target_updater = HardUpdate(loss, value_network_update_interval=1)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
+                                    batch_size=config.batch_size)
+    objects = {"loss": loss, "policy": policy, "optimizer": optimizer, "buffer": buffer}
+    counters = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
+    if run.resume:
+        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
+    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["frames"] if run.resume else None)
+    bar = progress(total=config.num_frames, enabled=run.progress, desc="dqn_cartpole")
+    bar.update(counters["frames"])
+    start = time.perf_counter() - counters["elapsed_s"]
+    while counters["frames"] < config.num_frames:
+        # One collector per evaluation interval, seeded from the frame count: a resumed run
+        # rebuilds exactly the collector an uninterrupted run builds at this point.
+        env.set_seed(config.seed + SEGMENT_SEED_STRIDE * (counters["frames"] // config.eval_every))
+        collector = Collector(
+            env, policy, frames_per_batch=config.frames_per_batch,
+            total_frames=config.eval_every,
+            init_random_frames=max(0, config.init_random_frames - counters["frames"]),
+        )
+        train_stats = _TrainStats()
+        for batch in collector:
+            buffer.extend(batch.reshape(-1))
+            counters["frames"] += batch.numel()
+            explore.step(batch.numel())
+            train_stats.add_episodes(batch)
+            if counters["frames"] >= config.init_random_frames:
+                for _ in range(config.updates_per_batch):
+                    train_stats.add_loss(_update(loss, optimizer, buffer, config))
+                    counters["updates"] += 1
+                    if counters["updates"] % config.target_update_interval == 0:
+                        target_updater.step()
+            bar.update(batch.numel())
+        collector.shutdown(close_env=False)
+        returns = evaluate_policy(eval_env, policy, episodes=config.eval_episodes,
+                                  max_steps=EVAL_MAX_STEPS,
+                                  seed=config.seed + EVAL_SEED_OFFSET)
+        counters["elapsed_s"] = time.perf_counter() - start
+        row = {**train_stats.summary(), "train/epsilon": float(explore.eps),
+               "train/updates": counters["updates"],
+               "eval/return_mean": returns.mean().item(),
+               "eval/return_std": returns.std(correction=0).item(),
+               "time/elapsed_s": counters["elapsed_s"],
+               "time/fps": counters["frames"] / counters["elapsed_s"]}
+        logger.log(counters["frames"], row)
+        bar.set_postfix(eval_return=f"{row['eval/return_mean']:.1f}")
+        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
+    bar.close()
+    logger.close()
+    plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
+                         out_png=out / "learning_curve.png", labels=["DQN"],
+                         title=f"DQN on {config.env}")
+    return pd.read_csv(out / METRICS_FILE)
+
+
+def _update(loss: DQNLoss, optimizer: torch.optim.Optimizer, buffer: TensorDictReplayBuffer,
+            config: DQNCartpoleConfig) -> float:
+    sample = buffer.sample()
+    loss_value = loss(sample)["loss"]
+    optimizer.zero_grad()
+    loss_value.backward()
+    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+    optimizer.step()
+    return loss_value.item()
+
+
+class _TrainStats:
+    """Means of the training losses and finished-episode returns since the last log row."""
+
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+        self.episode_returns: list[float] = []
+
+    def add_loss(self, value: float) -> None:
+        self.losses.append(value)
+
+    def add_episodes(self, batch) -> None:
+        done = batch["next", "done"].squeeze(-1)
+        self.episode_returns.extend(batch["next", "episode_reward"][done].flatten().tolist())
+
+    def summary(self) -> dict[str, float]:
+        row = {}
+        if self.losses:
+            row["train/loss"] = sum(self.losses) / len(self.losses)
+        if self.episode_returns:
+            row["train/episode_return"] = sum(self.episode_returns) / len(self.episode_returns)
+        return row
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(DQNCartpoleConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/dqn_cartpole")
+    metrics = train(run.config, run)
+    final = metrics["eval/return_mean"].iloc[-1]
+    print(f"final greedy return {final:.1f} (best {metrics['eval/return_mean'].max():.1f}) "
+          f"after {int(metrics['step'].iloc[-1])} frames in "
+          f"{metrics['time/elapsed_s'].iloc[-1]:.0f} s; outputs in {run.out}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
