@@ -30,6 +30,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import numbers
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -298,7 +299,9 @@ def _check_name(name: str) -> str:
 
 
 def _format_value(name: str, value: Any) -> str:
-    """The CSV cell of a metric value: exact ``repr`` of the float, empty for NaN."""
+    """The CSV cell of a metric value: an integer as is, a float's exact ``repr``, empty for NaN."""
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
     if isinstance(value, (str, bytes)):
         raise TypeError(f"metric {name!r} must be a real number, got {type(value).__name__}")
     try:

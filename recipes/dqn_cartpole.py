@@ -45,7 +45,7 @@ class DQNCartpoleConfig(RecipeConfig):
     env: str = param("dmc:cartpole/swingup", "Environment name (see pipeline.envs).")
     num_actions: int = param(5, "Evenly spaced force values, endpoints included.")
     frame_skip: int = param(4, "Physics steps per action (rewards are summed).")
-    num_frames: int = param(100_000, "Environment decisions collected in total.")
+    num_frames: int = param(50_000, "Environment decisions collected in total.")
     frames_per_batch: int = param(10, "Decisions per collector batch.")
     updates_per_batch: int = param(10, "Gradient updates after each collector batch.")
     init_random_frames: int = param(5_000, "Decisions taken uniformly at random first.")
@@ -59,8 +59,8 @@ class DQNCartpoleConfig(RecipeConfig):
     max_grad_norm: float = param(10.0, "Gradient-norm clipping threshold.")
     eps_init: float = param(1.0, "Initial epsilon of the epsilon-greedy behaviour policy.")
     eps_end: float = param(0.05, "Final epsilon.")
-    eps_decay_frames: int = param(50_000, "Decisions over which epsilon decays linearly.")
-    eval_every: int = param(10_000, "Decisions between evaluations and checkpoints.")
+    eps_decay_frames: int = param(25_000, "Decisions over which epsilon decays linearly.")
+    eval_every: int = param(5_000, "Decisions between evaluations and checkpoints.")
     eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
 
     def validate(self) -> None:
@@ -90,7 +90,7 @@ PRESETS: dict[str, dict] = {
                   hidden_sizes=(64, 64), updates_per_batch=2, eps_decay_frames=1_000,
                   eval_every=1_000, eval_episodes=1, target_update_interval=100),
     "default": {},
-    "paper": dict(num_frames=300_000, eps_decay_frames=100_000, eval_every=20_000,
+    "paper": dict(num_frames=200_000, eps_decay_frames=100_000, eval_every=10_000,
                   eval_episodes=10),
 }
 

@@ -73,3 +73,13 @@ def test_existing_run_is_never_overwritten_silently(tmp_path):
 def test_resume_needs_a_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match="has no checkpoint.pt to resume from"):
         run(tmp_path, "--resume")
+
+
+@pytest.mark.slow
+def test_default_preset_learns_to_swing_up(tmp_path):
+    """The default preset (50k decisions, about 8 minutes here) swings the pole up and holds it.
+
+    Measured: 861 with seed 0 (hanging still scores about 170, spinning about 200-400).
+    """
+    metrics = dqn_cartpole.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
+    assert metrics["eval/return_mean"].iloc[-1] >= 700
