@@ -1,0 +1,70 @@
+"""Iterative solvers for the non-symmetric linear systems of NOPG (``Lambda q = r``).
+
+``Lambda = I - P`` with ``P`` strictly sub-stochastic is not symmetric, so plain conjugate
+gradient does not apply; BiCGSTAB (van der Vorst, 1992) needs only products with ``Lambda``
+(or its transpose), which the sparse backend computes by gather and scatter without forming
+the matrix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """A solution ``x``, its relative residual ``||b - A x|| / ||b||`` and the iterations used."""
+
+    x: torch.Tensor
+    relative_residual: float
+    iterations: int
+
+
+class SolverError(RuntimeError):
+    """The iterative solver did not reach its tolerance."""
+
+
+def bicgstab(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
+             x0: torch.Tensor | None = None, tol: float = 1e-10,
+             max_iter: int = 1000) -> SolveResult:
+    """Solve ``A x = b`` for a non-singular, possibly non-symmetric ``A`` given as ``matvec``.
+
+    ``b [n]``; ``x0`` is the warm start (zeros by default). Stops when the relative residual
+    is below ``tol``; raises :class:`SolverError` after ``max_iter`` iterations or a
+    breakdown, with the residual reached, rather than return an unconverged answer.
+    """
+    b_norm = torch.linalg.vector_norm(b)
+    if b_norm == 0:
+        return SolveResult(torch.zeros_like(b), 0.0, 0)
+    x = torch.zeros_like(b) if x0 is None else x0.clone()
+    r = b - matvec(x)
+    r_hat = r.clone()
+    rho = alpha = omega = torch.ones((), dtype=b.dtype)
+    v = p = torch.zeros_like(b)
+    for iteration in range(max_iter + 1):
+        residual = float(torch.linalg.vector_norm(r) / b_norm)
+        if residual <= tol:
+            return SolveResult(x, residual, iteration)
+        if iteration == max_iter:
+            break
+        rho_next = torch.dot(r_hat, r)
+        if rho_next == 0 or omega == 0:
+            raise SolverError(f"BiCGSTAB broke down at iteration {iteration} "
+                              f"(relative residual {residual:.3e})")
+        beta = (rho_next / rho) * (alpha / omega)
+        rho = rho_next
+        p = r + beta * (p - omega * v)
+        v = matvec(p)
+        alpha = rho / torch.dot(r_hat, v)
+        s = r - alpha * v
+        t = matvec(s)
+        t_norm_sq = torch.dot(t, t)
+        omega = torch.dot(t, s) / t_norm_sq if t_norm_sq > 0 else torch.zeros((), dtype=b.dtype)
+        x = x + alpha * p + omega * s
+        r = s - omega * t
+    raise SolverError(f"BiCGSTAB did not reach tol={tol:g} in {max_iter} iterations "
+                      f"(relative residual {residual:.3e}); raise max_iter or check that the "
+                      "system is well conditioned (gamma close to 1 slows convergence)")

@@ -1,0 +1,417 @@
+"""NOPG: the nonparametric off-policy policy gradient (thesis chapter 5), as a TorchRL loss.
+
+Given transitions ``D = {s_i, a_i, r_i, s'_i, gamma_i}`` (``gamma_i = 0`` where the episode
+terminated) and kernels ``psi`` (state), ``varphi`` (action), ``phi`` (next state), the
+nonparametric Bellman equation (Definition 2, eq. 5.6) has the unique solution (Theorem 1)
+
+    V(s) = eps_pi(s)^T q,     q = Lambda^{-1} r,     Lambda = I - P,
+
+with the responsibilities (Nadaraya-Watson weights under the policy, eq. 5.5)
+
+    eps_i(s) = psi_i(s) varphi_i(pi(s)) / sum_j psi_j(s) varphi_j(pi(s))          (NOPG-D)
+    eps_i(s) = E_{a ~ pi(.|s)} [ psi_i(s) varphi_i(a) / sum_j psi_j(s) varphi_j(a) ]   (NOPG-S)
+
+and ``P_ij = gamma_i  E_{s' ~ phi_i} eps_j(s')``, the expectation over the next-state kernel
+taken at its mean ``s'_i`` (one sample, ``next_state_samples=1``) or by Monte Carlo. With
+``eps_0 = E_{s ~ mu_0} eps(s)`` over the given initial states the objective is
+``J = eps_0^T q`` and its full gradient (eq. 5.10, both terms A and B of eq. 5.9) is
+
+    grad J = (d eps_0^T) q + mu^T (dP) q,     mu = Lambda^{-T} eps_0,
+
+obtained here by solving ``Lambda q = r`` and ``Lambda^T mu = eps_0`` with ``q`` and ``mu``
+held constant in the surrogate ``eps_0(theta)^T q + mu^T P(theta) q`` (adjoint
+differentiation); ``loss_objective`` has the value ``-J`` and the gradient ``-grad J``.
+
+All kernel algebra is in float64 and in log space (weights are softmaxes), so a state far
+from the data still gets the weights of its nearest samples instead of 0/0.
+
+Backends:
+
+- ``"dense"``: every sample is a neighbour of every query; ``Lambda`` is factorised once per
+  update and both systems are solved directly. Exact; ``O(n^2)`` memory, ``O(n^3)`` time.
+- ``"sparse"``: each query keeps its ``num_neighbours`` nearest samples under the state
+  kernel (policy-independent, found once per dataset); only the action kernel is evaluated
+  per update, products with ``Lambda`` are gathers and scatters, and both systems are solved
+  by BiCGSTAB warm-started from the previous update. ``O(n k)`` memory.
+
+Keys read (remappable with ``set_keys``): ``observation``, ``action``,
+``("next", "observation")``, ``("next", "reward")`` ``[n, 1]``, ``("next", "terminated")``
+``[n, 1]``. Output: ``loss_objective`` ``[]``, and detached diagnostics ``return_estimate``
+``[]``, ``q`` ``[n]``, ``mu`` ``[n]``, ``solver_residual`` ``[]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from modules.kernels import cross_validated_bandwidth, scaled_sq_distances
+from modules.linear_solvers import bicgstab
+
+NEIGHBOUR_CHUNK_ELEMENTS = 2**24  # query-by-sample distances held at once by the sparse search
+
+
+@dataclass(frozen=True)
+class Bandwidths:
+    """Kernel bandwidths: ``state [ds]`` (psi), ``action [da]`` (varphi), ``next_state [ds]``."""
+
+    state: torch.Tensor
+    action: torch.Tensor
+    next_state: torch.Tensor
+
+
+def select_bandwidths(observation: torch.Tensor, action: torch.Tensor,
+                      next_observation: torch.Tensor, *, state_factor: float = 1.0,
+                      action_factor: float = 1.0, next_state_factor: float = 1.0) -> Bandwidths:
+    """Cross-validated bandwidths per dimension times a factor per space (appendix B.3.2)."""
+    generator = torch.Generator().manual_seed(0)
+    return Bandwidths(
+        state=cross_validated_bandwidth(observation, generator=generator) * state_factor,
+        action=cross_validated_bandwidth(action, generator=generator) * action_factor,
+        next_state=cross_validated_bandwidth(next_observation, generator=generator)
+        * next_state_factor,
+    )
+
+
+@dataclass
+class _Problem:
+    """What a dataset fixes, independent of the policy; built once per dataset."""
+
+    fingerprint: tuple
+    bandwidths: Bandwidths
+    states: torch.Tensor  # [n, ds] float64
+    actions: torch.Tensor  # [n, da] float64
+    rewards: torch.Tensor  # [n] float64
+    discounts: torch.Tensor  # [n] gamma_i, 0 where terminated
+    queries: torch.Tensor  # [m, ds] next-state samples (n * M, row-major) then initial states
+    neighbours: torch.Tensor | None  # [m, k] sample indices (sparse) or None (dense: all)
+    log_psi: torch.Tensor  # [m, k] or [m, n] unnormalised log state kernel
+
+
+class NOPGLoss(LossModule):
+    """Nonparametric off-policy policy gradient loss (NOPG-D and NOPG-S); see the module doc.
+
+    Args:
+        actor: a ``TensorDictModule`` writing ``action`` from ``observation`` (NOPG-D), or a
+            ``ProbabilisticActor`` (NOPG-S).
+        gamma: discount factor in (0, 1).
+        initial_states: ``[n0, obs_dim]`` samples of the initial-state distribution mu_0.
+        bandwidths: the kernel bandwidths; chosen from the first dataset if ``None``.
+        state_factor, action_factor, next_state_factor: multiply the chosen bandwidths.
+        backend: ``"dense"`` (exact) or ``"sparse"`` (scalable).
+        num_neighbours: neighbours per query of the sparse backend.
+        policy_samples: Monte-Carlo actions per state for a stochastic actor.
+        gaussian_closed_form: for a Gaussian stochastic actor, integrate the action kernel
+            against the policy in closed form, ``E_a varphi_i(a) = N(a_i; mu(s), S + H)``,
+            before normalising over samples (an approximation of eq. 5.5 that moves the
+            expectation inside the normalisation, exact in the limit of zero policy variance).
+        next_state_samples: samples of each next-state kernel phi_i; 1 uses its mean ``s'_i``.
+        solver_tol, solver_max_iter: BiCGSTAB settings of the sparse backend.
+        seed: seeds the next-state samples and the cross-validation subsample.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of the dataset; remap with ``set_keys``."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        next_observation: NestedKey = ("next", "observation")
+        reward: NestedKey = ("next", "reward")
+        terminated: NestedKey = ("next", "terminated")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    out_keys = ["loss_objective"]
+
+    def __init__(self, actor: TensorDictModule, *, gamma: float, initial_states: torch.Tensor,
+                 bandwidths: Bandwidths | None = None, state_factor: float = 1.0,
+                 action_factor: float = 1.0, next_state_factor: float = 1.0,
+                 backend: Literal["dense", "sparse"] = "dense", num_neighbours: int = 50,
+                 policy_samples: int = 16, gaussian_closed_form: bool = False,
+                 next_state_samples: int = 1, solver_tol: float = 1e-10,
+                 solver_max_iter: int = 1000, seed: int = 0) -> None:
+        super().__init__()
+        if not 0 < gamma < 1:
+            raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+        if initial_states.ndim != 2 or initial_states.shape[0] < 1:
+            raise ValueError("initial_states must have shape [n0, obs_dim] with n0 >= 1, got "
+                             f"{tuple(initial_states.shape)}")
+        if not bool(initial_states.isfinite().all()):
+            raise ValueError("initial_states contains NaN or inf")
+        if backend not in ("dense", "sparse"):
+            raise ValueError(f"backend must be 'dense' or 'sparse', got {backend!r}")
+        for name, value in (("num_neighbours", num_neighbours),
+                            ("policy_samples", policy_samples),
+                            ("next_state_samples", next_state_samples)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        self.actor_network = actor
+        self.stochastic = hasattr(actor, "get_dist")
+        if gaussian_closed_form and not self.stochastic:
+            raise ValueError("gaussian_closed_form needs a stochastic (ProbabilisticActor) actor")
+        self.gamma = gamma
+        self.register_buffer("initial_states", initial_states.detach().to(torch.float64))
+        self.bandwidths = bandwidths
+        self.factors = (state_factor, action_factor, next_state_factor)
+        self.backend = backend
+        self.num_neighbours = num_neighbours
+        self.policy_samples = policy_samples
+        self.gaussian_closed_form = gaussian_closed_form
+        self.next_state_samples = next_state_samples
+        self.solver_tol = solver_tol
+        self.solver_max_iter = solver_max_iter
+        self.seed = seed
+        self._problem: _Problem | None = None
+        self._warm_start: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """The NOPG loss of the dataset ``tensordict`` (batch ``[n]``) under the actor."""
+        problem = self._prepare(tensordict)
+        n = problem.rewards.shape[0]
+        weights = self._responsibilities(problem)  # [m, k] or [m, n]
+        m_next = n * self.next_state_samples
+        p_rows = self._transition_rows(problem, weights[:m_next])  # [n, M k] or [n, n]
+        eps0 = self._initial_weights(problem, weights[m_next:])  # [n]
+        with torch.no_grad():
+            q, mu, residual = self._solve(problem, p_rows.detach(), eps0.detach())
+        p_times_q = self._p_matvec(problem, p_rows, q)  # [n], differentiable in p_rows
+        surrogate = eps0 @ q + mu @ p_times_q
+        return_estimate = (eps0 @ q).detach()
+        loss = -(return_estimate + surrogate - surrogate.detach())
+        return TensorDict({
+            "loss_objective": loss.to(self._actor_dtype()),
+            "return_estimate": return_estimate,
+            "q": q, "mu": mu,
+            "solver_residual": torch.as_tensor(residual, dtype=torch.float64),
+        }, batch_size=[])
+
+    def value(self, states: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """``V(s) = eps(s)^T q`` at ``states [m, obs_dim]``, with ``q`` from :meth:`forward`."""
+        return self._weights_at(states) @ q.to(torch.float64)
+
+    def state_visitation(self, states: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
+        """The state-visitation estimate ``eps(s)^T mu`` at ``states [m, obs_dim]`` (fig. 5.5)."""
+        return self._weights_at(states) @ mu.to(torch.float64)
+
+    @property
+    def prepared_bandwidths(self) -> Bandwidths:
+        """The bandwidths in use (given, or chosen from the last dataset)."""
+        if self._problem is None:
+            raise RuntimeError("no dataset seen yet: call the loss on a dataset first")
+        return self._problem.bandwidths
+
+    def _prepare(self, tensordict: TensorDictBase) -> _Problem:
+        keys = self.tensor_keys
+        observation = _read(tensordict, keys.observation, 2)
+        action = _read(tensordict, keys.action, 2)
+        next_observation = _read(tensordict, keys.next_observation, 2)
+        reward = _read(tensordict, keys.reward, 2).squeeze(-1)
+        terminated = _read(tensordict, keys.terminated, 2).squeeze(-1).bool()
+        fingerprint = tuple((t.data_ptr(), tuple(t.shape), t._version) for t in
+                            (observation, action, next_observation, reward, terminated))
+        if self._problem is not None and self._problem.fingerprint == fingerprint:
+            return self._problem
+        n = observation.shape[0]
+        if next_observation.shape != observation.shape:
+            raise ValueError(f"{keys.next_observation} has shape {tuple(next_observation.shape)}"
+                             f" but {keys.observation} has {tuple(observation.shape)}")
+        if self.initial_states.shape[1] != observation.shape[1]:
+            raise ValueError(f"initial_states have {self.initial_states.shape[1]} dims, the "
+                             f"observations {observation.shape[1]}")
+        if n < 2:
+            raise ValueError(f"NOPG needs at least two transitions, got {n}")
+        bandwidths = self.bandwidths or select_bandwidths(
+            observation, action, next_observation, state_factor=self.factors[0],
+            action_factor=self.factors[1], next_state_factor=self.factors[2])
+        bandwidths = Bandwidths(*(b.to(torch.float64) for b in
+                                  (bandwidths.state, bandwidths.action, bandwidths.next_state)))
+        next_queries = self._next_state_queries(next_observation, bandwidths)
+        queries = torch.cat([next_queries, self.initial_states])  # [m, ds]
+        states = observation.to(torch.float64)
+        if self.backend == "dense":
+            neighbours = None
+            log_psi = -0.5 * scaled_sq_distances(queries, states, bandwidths.state)  # [m, n]
+        else:
+            neighbours, log_psi = _nearest(queries, states, bandwidths.state,
+                                           min(self.num_neighbours, n))
+        self._problem = _Problem(
+            fingerprint=fingerprint, bandwidths=bandwidths, states=states,
+            actions=action.to(torch.float64),
+            rewards=reward.to(torch.float64),
+            discounts=(~terminated).to(torch.float64) * self.gamma,
+            queries=queries, neighbours=neighbours, log_psi=log_psi)
+        self._warm_start = None
+        return self._problem
+
+    def _next_state_queries(self, next_observation: torch.Tensor,
+                            bandwidths: Bandwidths) -> torch.Tensor:
+        """``[n * M, ds]``: the means of phi_i (M = 1) or M samples of each, row-major."""
+        means = next_observation.to(torch.float64)
+        if self.next_state_samples == 1:
+            return means
+        generator = torch.Generator().manual_seed(self.seed)
+        noise = torch.randn(means.shape[0], self.next_state_samples, means.shape[1],
+                            generator=generator, dtype=torch.float64)  # [n, M, ds]
+        return (means[:, None] + noise * bandwidths.next_state).reshape(-1, means.shape[1])
+
+    def _responsibilities(self, problem: _Problem) -> torch.Tensor:
+        """eps_j(x) at every query ``x`` over its neighbours ``j``: ``[m, k]`` or ``[m, n]``."""
+        return self._weights(problem.queries, problem.log_psi, problem.neighbours,
+                             problem.actions, problem.bandwidths)
+
+    def _weights_at(self, states: torch.Tensor) -> torch.Tensor:
+        """Dense eps(s) ``[m, n]`` at arbitrary states, for plots of V and mu."""
+        problem = self._problem
+        if problem is None:
+            raise RuntimeError("no dataset seen yet: call the loss on a dataset first")
+        states = states.to(torch.float64)
+        log_psi = -0.5 * scaled_sq_distances(states, problem.states, problem.bandwidths.state)
+        with torch.no_grad():
+            return self._weights(states, log_psi, None, problem.actions, problem.bandwidths)
+
+    def _weights(self, queries: torch.Tensor, log_psi: torch.Tensor,
+                 neighbours: torch.Tensor | None, actions: torch.Tensor,
+                 bandwidths: Bandwidths) -> torch.Tensor:
+        support_actions = actions if neighbours is None else actions[neighbours]
+        # support_actions: [n, da] (dense) or [m, k, da] (sparse)
+        h_a = bandwidths.action
+        td = TensorDict({self.tensor_keys.observation: queries.to(self._actor_dtype())},
+                        batch_size=[queries.shape[0]])
+        if not self.stochastic:
+            policy_action = self.actor_network(td).get(self.tensor_keys.action)
+            log_phi = _log_action_kernel(policy_action.to(torch.float64), support_actions, h_a)
+            return torch.softmax(log_psi + log_phi, dim=-1)
+        dist = self.actor_network.get_dist(td)
+        if self.gaussian_closed_form:
+            loc, scale = _gaussian_parameters(dist)
+            widths = torch.sqrt(scale.to(torch.float64).pow(2) + h_a.pow(2))  # [m, da]
+            log_phi = _log_action_kernel(loc.to(torch.float64), support_actions, widths)
+            return torch.softmax(log_psi + log_phi, dim=-1)
+        samples = dist.rsample((self.policy_samples,)).to(torch.float64)  # [N, m, da]
+        log_phi = torch.stack([_log_action_kernel(a, support_actions, h_a) for a in samples])
+        return torch.softmax(log_psi + log_phi, dim=-1).mean(0)
+
+    def _actor_dtype(self) -> torch.dtype:
+        parameter = next(self.actor_network.parameters(), None)
+        return torch.get_default_dtype() if parameter is None else parameter.dtype
+
+    def _transition_rows(self, problem: _Problem, next_weights: torch.Tensor) -> torch.Tensor:
+        """Rows of P: ``gamma_i`` times the mean of eps over the M samples of phi_i."""
+        n, m_samples = problem.rewards.shape[0], self.next_state_samples
+        if problem.neighbours is None:
+            rows = next_weights.reshape(n, m_samples, n).mean(1)  # [n, n]
+        else:
+            rows = next_weights.reshape(n, m_samples * next_weights.shape[-1]) / m_samples
+        return problem.discounts[:, None] * rows
+
+    def _row_columns(self, problem: _Problem) -> torch.Tensor:
+        """Column index of every stored entry of P (sparse backend): ``[n, M k]``."""
+        n = problem.rewards.shape[0]
+        return problem.neighbours[: n * self.next_state_samples].reshape(n, -1)
+
+    def _initial_weights(self, problem: _Problem, initial_weights: torch.Tensor) -> torch.Tensor:
+        """eps_0: the mean responsibilities over the initial states, ``[n]``."""
+        n = problem.rewards.shape[0]
+        if problem.neighbours is None:
+            return initial_weights.mean(0)
+        columns = problem.neighbours[n * self.next_state_samples:]  # [n0, k]
+        eps0 = torch.zeros(n, dtype=torch.float64).index_add(
+            0, columns.flatten(), initial_weights.flatten())
+        return eps0 / initial_weights.shape[0]
+
+    def _p_matvec(self, problem: _Problem, p_rows: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        if problem.neighbours is None:
+            return p_rows @ x
+        return (p_rows * x[self._row_columns(problem)]).sum(-1)
+
+    def _pt_matvec(self, problem: _Problem, p_rows: torch.Tensor,
+                   x: torch.Tensor) -> torch.Tensor:
+        if problem.neighbours is None:
+            return p_rows.T @ x
+        columns = self._row_columns(problem)
+        return torch.zeros_like(x).index_add(0, columns.flatten(),
+                                             (p_rows * x[:, None]).flatten())
+
+    def _solve(self, problem: _Problem, p_rows: torch.Tensor,
+               eps0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+        """``q = Lambda^{-1} r`` and ``mu = Lambda^{-T} eps_0``, and the larger residual."""
+        r = problem.rewards
+        if problem.neighbours is None:
+            lam = torch.eye(r.shape[0], dtype=torch.float64) - p_rows
+            lu, pivots = torch.linalg.lu_factor(lam)
+            q = torch.linalg.lu_solve(lu, pivots, r[:, None]).squeeze(-1)
+            mu = torch.linalg.lu_solve(lu, pivots, eps0[:, None], adjoint=True).squeeze(-1)
+            residual = max(_relative_residual(lam @ q, r), _relative_residual(lam.T @ mu, eps0))
+            return q, mu, residual
+        q0, mu0 = self._warm_start or (None, None)
+        q_result = bicgstab(lambda x: x - self._p_matvec(problem, p_rows, x), r, x0=q0,
+                            tol=self.solver_tol, max_iter=self.solver_max_iter)
+        mu_result = bicgstab(lambda x: x - self._pt_matvec(problem, p_rows, x), eps0, x0=mu0,
+                             tol=self.solver_tol, max_iter=self.solver_max_iter)
+        self._warm_start = (q_result.x, mu_result.x)
+        return (q_result.x, mu_result.x,
+                max(q_result.relative_residual, mu_result.relative_residual))
+
+
+def _log_action_kernel(policy_action: torch.Tensor, support_actions: torch.Tensor,
+                       width: torch.Tensor) -> torch.Tensor:
+    """Unnormalised log varphi between each query's action and its support's actions.
+
+    ``policy_action [m, da]``; ``support_actions [n, da]`` (shared) or ``[m, k, da]``;
+    ``width [da]`` or ``[m, da]`` -> ``[m, n]`` or ``[m, k]``.
+    """
+    if support_actions.ndim == 2 and width.ndim == 1:
+        return -0.5 * scaled_sq_distances(policy_action, support_actions, width)
+    support = support_actions if support_actions.ndim == 3 else support_actions[None]
+    w = width if width.ndim == 1 else width[:, None, :]
+    return -0.5 * ((policy_action[:, None, :] - support) / w).pow(2).sum(-1)
+
+
+def _gaussian_parameters(dist: torch.distributions.Distribution) -> tuple[torch.Tensor,
+                                                                          torch.Tensor]:
+    base = dist.base_dist if isinstance(dist, torch.distributions.Independent) else dist
+    if not isinstance(base, torch.distributions.Normal):
+        raise ValueError("gaussian_closed_form needs a Normal (or Independent Normal) policy, "
+                         f"got {type(dist).__name__}; use Monte-Carlo actions instead")
+    return base.loc, base.scale
+
+
+def _nearest(queries: torch.Tensor, states: torch.Tensor, bandwidth: torch.Tensor,
+             k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` samples nearest each query under the state kernel: indices and log psi."""
+    chunk = max(1, NEIGHBOUR_CHUNK_ELEMENTS // states.shape[0])
+    indices, log_psi = [], []
+    for start in range(0, queries.shape[0], chunk):
+        sq = scaled_sq_distances(queries[start : start + chunk], states, bandwidth)  # [c, n]
+        values, index = torch.topk(sq, k, dim=-1, largest=False)
+        indices.append(index)
+        log_psi.append(-0.5 * values)
+    return torch.cat(indices), torch.cat(log_psi)
+
+
+def _read(tensordict: TensorDictBase, key: NestedKey, ndim: int) -> torch.Tensor:
+    if key not in tensordict.keys(include_nested=True):
+        raise KeyError(f"the dataset has no entry {key!r}; it has "
+                       f"{sorted(map(str, tensordict.keys(True, True)))}. Remap with set_keys.")
+    value = tensordict.get(key)
+    if value.ndim != ndim:
+        raise ValueError(f"{key!r} must have shape [n, d] ({ndim} dims), got {tuple(value.shape)}")
+    if value.dtype.is_floating_point and not bool(value.isfinite().all()):
+        bad = int((~value.isfinite()).sum())
+        raise ValueError(f"{key!r} contains {bad} NaN or inf values")
+    return value
+
+
+def _relative_residual(lhs: torch.Tensor, rhs: torch.Tensor) -> float:
+    denominator = torch.linalg.vector_norm(rhs)
+    return float(torch.linalg.vector_norm(lhs - rhs) / denominator) if denominator > 0 else 0.0

@@ -1,0 +1,307 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.modules import ProbabilisticActor
+from torchrl.modules.distributions import IndependentNormal
+
+from modules.nopg import Bandwidths, NOPGLoss
+
+F64 = torch.float64
+
+
+def transitions(obs, act, next_obs, reward, terminated=None):
+    n = obs.shape[0]
+    if terminated is None:
+        terminated = torch.zeros(n, 1, dtype=torch.bool)
+    return TensorDict({"observation": obs, "action": act, ("next", "observation"): next_obs,
+                       ("next", "reward"): reward, ("next", "terminated"): terminated}, [n])
+
+
+class ConstantAction(torch.nn.Module):
+    """pi(s) = theta for every state."""
+
+    def __init__(self, theta: float) -> None:
+        super().__init__()
+        self.theta = torch.nn.Parameter(torch.tensor([theta], dtype=F64))
+
+    def forward(self, obs):
+        return self.theta.expand(obs.shape[0], 1)
+
+
+def one_state_two_actions(terminal_second: bool = False):
+    """Two samples at the same state s = 0 with actions -1 and +1, rewards 1 and 0, self-loops.
+
+    With h_a = 1, eps_1(0) = sigma(-2 theta) for pi = theta: the state kernel is equal for
+    both samples and log varphi_1 - log varphi_2 = ((theta - 1)^2 - (theta + 1)^2) / 2.
+    """
+    zeros = torch.zeros(2, 1, dtype=F64)
+    terminated = torch.tensor([[False], [terminal_second]])
+    data = transitions(zeros, torch.tensor([[-1.0], [1.0]], dtype=F64), zeros,
+                       torch.tensor([[1.0], [0.0]], dtype=F64), terminated)
+    bandwidths = Bandwidths(state=torch.ones(1, dtype=F64), action=torch.ones(1, dtype=F64),
+                            next_state=torch.ones(1, dtype=F64))
+    return data, bandwidths
+
+
+@pytest.mark.parametrize("backend", ["dense", "sparse"])
+def test_two_sample_mdp_matches_the_hand_computed_solution(backend):
+    gamma, theta = 0.9, 0.3
+    data, bandwidths = one_state_two_actions()
+    actor = TensorDictModule(ConstantAction(theta), ["observation"], ["action"])
+    loss = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1), bandwidths=bandwidths,
+                    backend=backend, solver_tol=1e-14)
+    out = loss(data)
+    e1 = 1 / (1 + math.exp(2 * theta))
+    e = torch.tensor([e1, 1 - e1], dtype=F64)
+    # P = gamma 1 e^T, so q = r + gamma/(1-gamma) (e^T r) 1, mu = e / (1 - gamma), J = e1/(1-g)
+    torch.testing.assert_close(out["q"], torch.tensor([1.0, 0.0], dtype=F64)
+                               + gamma / (1 - gamma) * e1)
+    torch.testing.assert_close(out["mu"], e / (1 - gamma))
+    torch.testing.assert_close(out["return_estimate"], torch.tensor(e1 / (1 - gamma), dtype=F64))
+    out["loss_objective"].backward()
+    grad = actor.module.theta.grad
+    torch.testing.assert_close(grad, torch.tensor([2 * e1 * (1 - e1) / (1 - gamma)], dtype=F64))
+
+
+def test_terminal_transition_has_no_future():
+    gamma, theta = 0.9, -0.2
+    data, bandwidths = one_state_two_actions(terminal_second=True)
+    actor = TensorDictModule(ConstantAction(theta), ["observation"], ["action"])
+    out = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1),
+                   bandwidths=bandwidths)(data)
+    e1 = 1 / (1 + math.exp(2 * theta))
+    # q_2 = r_2 = 0 (gamma_2 = 0) and q_1 = 1 + gamma e1 q_1
+    torch.testing.assert_close(out["q"], torch.tensor([1 / (1 - gamma * e1), 0.0], dtype=F64))
+    torch.testing.assert_close(out["return_estimate"],
+                               torch.tensor(e1 / (1 - gamma * e1), dtype=F64))
+
+
+def random_problem(n=40, seed=0, dtype=F64):
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n, 2, generator=generator, dtype=dtype) * 4 - 2
+    act = torch.rand(n, 1, generator=generator, dtype=dtype) * 2 - 1
+    next_obs = obs + 0.3 * act + 0.1 * torch.randn(n, 2, generator=generator, dtype=dtype)
+    reward = -(obs.pow(2).sum(-1, keepdim=True)) - 0.1 * act.pow(2)
+    terminated = torch.rand(n, 1, generator=generator) < 0.1
+    s0 = torch.rand(4, 2, generator=generator, dtype=dtype) * 2 - 1
+    return transitions(obs, act, next_obs, reward, terminated), s0
+
+
+def deterministic_actor(seed=0):
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    return TensorDictModule(net.double(), ["observation"], ["action"])
+
+
+def gaussian_actor(std: float, seed=0):
+    torch.manual_seed(seed)
+
+    class MeanAndScale(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.mean = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.Tanh(),
+                                            torch.nn.Linear(8, 1))
+            self.log_std = torch.nn.Parameter(torch.tensor([math.log(std)]))
+
+        def forward(self, obs):
+            loc = self.mean(obs)
+            return loc, self.log_std.exp().expand_as(loc)
+
+    module = TensorDictModule(MeanAndScale().double(), ["observation"], ["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action"],
+                              distribution_class=IndependentNormal, return_log_prob=False)
+
+
+BANDWIDTHS = Bandwidths(state=torch.tensor([0.5, 0.5], dtype=F64),
+                        action=torch.tensor([0.3], dtype=F64),
+                        next_state=torch.tensor([0.5, 0.5], dtype=F64))
+
+
+def parameters_vector(module):
+    return torch.cat([p.detach().flatten() for p in module.parameters()])
+
+
+def set_parameters(module, vector):
+    offset = 0
+    for p in module.parameters():
+        p.data.copy_(vector[offset : offset + p.numel()].view_as(p))
+        offset += p.numel()
+
+
+def finite_difference_gradient(loss, data, module, step=1e-6, seed=None):
+    theta = parameters_vector(module)
+    grad = torch.zeros_like(theta)
+    for i in range(theta.numel()):
+        values = []
+        for sign in (1, -1):
+            shifted = theta.clone()
+            shifted[i] += sign * step
+            set_parameters(module, shifted)
+            if seed is not None:
+                torch.manual_seed(seed)
+            values.append(loss(data)["return_estimate"].item())
+        grad[i] = (values[0] - values[1]) / (2 * step)
+    set_parameters(module, theta)
+    return grad
+
+
+def autograd_gradient(loss, data, module, seed=None):
+    module.zero_grad()
+    if seed is not None:
+        torch.manual_seed(seed)
+    (-loss(data)["loss_objective"]).backward()
+    return torch.cat([p.grad.flatten() for p in module.parameters()])
+
+
+@pytest.mark.parametrize("backend", ["dense", "sparse"])
+def test_deterministic_gradient_matches_finite_differences(backend):
+    data, s0 = random_problem()
+    actor = deterministic_actor()
+    loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS,
+                    backend=backend, num_neighbours=40, solver_tol=1e-13)
+    # the iterative solver's tolerance (1e-13 relative) bounds the finite differences' accuracy
+    torch.testing.assert_close(autograd_gradient(loss, data, actor),
+                               finite_difference_gradient(loss, data, actor, step=1e-5),
+                               rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_stochastic_gradient_matches_finite_differences(closed_form):
+    data, s0 = random_problem(seed=1)
+    actor = gaussian_actor(std=0.4)
+    loss = NOPGLoss(actor, gamma=0.9, initial_states=s0, bandwidths=BANDWIDTHS,
+                    gaussian_closed_form=closed_form, policy_samples=8)
+    seed = None if closed_form else 123  # the same Monte-Carlo noise at every evaluation
+    torch.testing.assert_close(autograd_gradient(loss, data, actor, seed),
+                               finite_difference_gradient(loss, data, actor, seed=seed),
+                               rtol=1e-5, atol=1e-7)
+
+
+def test_gradient_has_both_terms_of_eq_5_9():
+    """The full gradient differs from the semi-gradient that ignores dP (term B)."""
+    data, s0 = random_problem(seed=2)
+    actor = deterministic_actor(seed=3)
+    loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS)
+    full = autograd_gradient(loss, data, actor)
+    out = loss(data)
+    problem = loss._problem
+    weights = loss._responsibilities(problem)
+    eps0 = loss._initial_weights(problem, weights[data.shape[0]:])
+    actor.zero_grad()
+    (eps0 @ out["q"]).backward()
+    term_a = torch.cat([p.grad.flatten() for p in actor.parameters()])
+    assert torch.linalg.vector_norm(full - term_a) > 1e-3 * torch.linalg.vector_norm(full)
+
+
+def test_theorem_1_the_solution_satisfies_the_nonparametric_bellman_equation():
+    data, s0 = random_problem(n=50, seed=4)
+    actor = deterministic_actor(seed=5)
+    loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS)
+    out = loss(data)
+    problem = loss._problem
+    weights = loss._responsibilities(problem)
+    p = loss._transition_rows(problem, weights[: data.shape[0]])
+    assert bool((p >= 0).all())
+    torch.testing.assert_close(p.sum(-1), problem.discounts)  # strictly sub-stochastic rows
+    lam = torch.eye(50, dtype=F64) - p
+    assert torch.linalg.matrix_rank(lam) == 50
+    # eq. 5.6 at arbitrary states: V(s) = eps(s)^T (r + gamma_i V(s'_i))
+    states = torch.rand(20, 2, dtype=F64) * 4 - 2
+    next_values = loss.value(data["next", "observation"], out["q"])
+    rhs = loss._weights_at(states) @ (problem.rewards + problem.discounts * next_values)
+    torch.testing.assert_close(loss.value(states, out["q"]), rhs, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out["return_estimate"], loss.value(s0, out["q"]).mean())
+
+
+def test_stochastic_tends_to_deterministic_as_the_variance_vanishes():
+    data, s0 = random_problem(seed=6)
+    deterministic = deterministic_actor(seed=7)
+    stochastic = gaussian_actor(std=1e-5, seed=7)
+    stochastic.module[0].module.mean.load_state_dict(deterministic.module.state_dict())
+    out_d = NOPGLoss(deterministic, gamma=0.9, initial_states=s0, bandwidths=BANDWIDTHS)(data)
+    for closed_form in (True, False):
+        loss_s = NOPGLoss(stochastic, gamma=0.9, initial_states=s0, bandwidths=BANDWIDTHS,
+                          gaussian_closed_form=closed_form, policy_samples=4)
+        out_s = loss_s(data)
+        torch.testing.assert_close(out_s["return_estimate"], out_d["return_estimate"],
+                                   rtol=1e-4, atol=1e-6)
+
+
+def test_sparse_backend_agrees_with_the_exact_one():
+    data, s0 = random_problem(n=300, seed=8)
+    actor = deterministic_actor(seed=9)
+    narrow = Bandwidths(state=torch.tensor([0.15, 0.15], dtype=F64),
+                        action=torch.tensor([0.3], dtype=F64),
+                        next_state=torch.tensor([0.15, 0.15], dtype=F64))
+    dense = NOPGLoss(actor, gamma=0.9, initial_states=s0, bandwidths=narrow)
+    sparse = NOPGLoss(actor, gamma=0.9, initial_states=s0, bandwidths=narrow, backend="sparse",
+                      num_neighbours=60)
+    grad_dense = autograd_gradient(dense, data, actor)
+    grad_sparse = autograd_gradient(sparse, data, actor)
+    torch.testing.assert_close(sparse(data)["return_estimate"], dense(data)["return_estimate"],
+                               rtol=1e-3, atol=1e-6)
+    cosine = torch.nn.functional.cosine_similarity(grad_dense, grad_sparse, dim=0)
+    assert cosine > 0.999
+
+
+def test_float32_dataset_and_actor_are_accepted():
+    data, s0 = random_problem(seed=10, dtype=torch.float32)
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(2, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    actor = TensorDictModule(net, ["observation"], ["action"])
+    out = NOPGLoss(actor, gamma=0.9, initial_states=s0)(data)
+    assert out["loss_objective"].dtype == torch.float32
+    assert out["return_estimate"].dtype == F64
+    out["loss_objective"].backward()
+    assert all(p.grad is not None and p.grad.isfinite().all() for p in net.parameters())
+
+
+def test_bandwidths_are_chosen_from_the_data_and_scaled_by_the_factors():
+    data, s0 = random_problem(seed=11)
+    actor = deterministic_actor()
+    plain = NOPGLoss(actor, gamma=0.9, initial_states=s0)
+    plain(data)
+    scaled = NOPGLoss(actor, gamma=0.9, initial_states=s0, state_factor=2.0, action_factor=10.0)
+    scaled(data)
+    torch.testing.assert_close(scaled.prepared_bandwidths.state,
+                               2.0 * plain.prepared_bandwidths.state)
+    torch.testing.assert_close(scaled.prepared_bandwidths.action,
+                               10.0 * plain.prepared_bandwidths.action)
+
+
+def test_keys_can_be_remapped():
+    data, s0 = random_problem(seed=12)
+    data.rename_key_(("next", "reward"), "cost")
+    loss = NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0, bandwidths=BANDWIDTHS)
+    with pytest.raises(KeyError, match=r"no entry .*reward.*set_keys"):
+        loss(data)
+    loss.set_keys(reward="cost")
+    assert loss(data)["return_estimate"].isfinite()
+
+
+@pytest.mark.parametrize("mutate, error, message", [
+    (lambda d: d["observation"].__setitem__((0, 0), float("nan")), ValueError,
+     "'observation' contains 1 NaN or inf"),
+    (lambda d: d.set("action", d["action"].squeeze(-1)), ValueError, r"shape \[n, d\]"),
+])
+def test_bad_datasets_are_refused(mutate, error, message):
+    data, s0 = random_problem(seed=13)
+    mutate(data)
+    with pytest.raises(error, match=message):
+        NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0)(data)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(gamma=1.0), r"gamma must be in \(0, 1\)"),
+    (dict(initial_states=torch.zeros(3)), r"initial_states must have shape \[n0, obs_dim\]"),
+    (dict(backend="gpu"), "backend must be 'dense' or 'sparse'"),
+    (dict(num_neighbours=0), "num_neighbours must be >= 1"),
+    (dict(gaussian_closed_form=True), "needs a stochastic"),
+])
+def test_bad_arguments_are_refused(kwargs, message):
+    arguments = dict(gamma=0.9, initial_states=torch.zeros(2, 2)) | kwargs
+    with pytest.raises(ValueError, match=message):
+        NOPGLoss(deterministic_actor(), **arguments)
