@@ -11,10 +11,12 @@ kernels over the samples, so they never divide 0 by 0 far from the data: the nea
 the weights, and the functions here that only feed weights drop it.
 
 Bandwidths are chosen per dimension (appendix B.3.2): leave-one-out maximum-likelihood
-cross-validation of a one-dimensional kernel density estimate over a grid of candidates,
-falling back to Silverman's rule where cross-validation has no interior optimum (the best
-candidate is the smallest one, as for data on a few repeated values), then multiplied by a
-hand-set factor per space.
+cross-validation of a one-dimensional kernel density estimate of the dimension's distinct
+values over a grid of candidates, falling back to Silverman's rule where cross-validation has
+no interior optimum (the best candidate is the smallest or the largest, as for data on a
+regular grid) or too few distinct values; the caller then multiplies them by hand-set factors.
+Repeated values are dropped first because their leave-one-out likelihood grows without bound
+as the bandwidth shrinks (clipped actions, grid datasets).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import torch
 
 CV_GRID_SIZE = 40
 CV_GRID_RANGE = (1e-2, 1e1)  # candidates, as multiples of Silverman's bandwidth
+MIN_DISTINCT_VALUES = 5
 
 
 def scaled_sq_distances(x: torch.Tensor, y: torch.Tensor, bandwidth: torch.Tensor) -> torch.Tensor:
@@ -78,25 +81,28 @@ def cross_validated_bandwidth(x: torch.Tensor, *, max_samples: int = 2000,
     """Per-dimension bandwidths by leave-one-out likelihood cross-validation, ``[n, d] -> [d]``.
 
     For each dimension the candidates are ``CV_GRID_SIZE`` log-spaced multiples (in
-    ``CV_GRID_RANGE``) of Silverman's one-dimensional bandwidth; the one maximising the
-    leave-one-out log-likelihood of the 1-D kernel density estimate wins. Where the smallest
-    candidate wins (no interior optimum: the data sit on a few repeated values, whose
-    likelihood grows without bound as the bandwidth shrinks), Silverman's bandwidth is used.
-    At most ``max_samples`` samples (drawn with ``generator``) enter the likelihood.
+    ``CV_GRID_RANGE``) of Silverman's one-dimensional bandwidth of that dimension; the one
+    maximising the leave-one-out log-likelihood of the 1-D kernel density estimate of the
+    distinct values wins. Silverman's bandwidth is kept where the best candidate lies on the
+    edge of the grid or the dimension has fewer than ``MIN_DISTINCT_VALUES`` distinct values.
+    At most ``max_samples`` distinct values (drawn with ``generator``) enter the likelihood.
     """
     n, d = _check_samples(x)
-    if n > max_samples:
-        x = x[torch.randperm(n, generator=generator)[:max_samples]]
     x = x.to(torch.float64)
-    fallback = torch.stack([silverman_bandwidth(x[:, k : k + 1])[0] for k in range(d)])  # [d]
     factors = torch.logspace(math.log10(CV_GRID_RANGE[0]), math.log10(CV_GRID_RANGE[1]),
                              CV_GRID_SIZE, dtype=torch.float64)  # [G]
     chosen = []
     for k in range(d):
-        column = x[:, k]  # [n]
-        scores = torch.stack([_loo_log_likelihood(column, fallback[k] * f) for f in factors])
+        silverman = silverman_bandwidth(x[:, k : k + 1])[0]
+        distinct = torch.unique(x[:, k])  # [u]
+        if distinct.numel() > max_samples:
+            distinct = distinct[torch.randperm(distinct.numel(), generator=generator)[:max_samples]]
+        if distinct.numel() < MIN_DISTINCT_VALUES:
+            chosen.append(silverman)
+            continue
+        scores = torch.stack([_loo_log_likelihood(distinct, silverman * f) for f in factors])
         best = int(scores.argmax())
-        chosen.append(fallback[k] if best == 0 else fallback[k] * factors[best])
+        chosen.append(silverman if best in (0, CV_GRID_SIZE - 1) else silverman * factors[best])
     return torch.stack(chosen)
 
 

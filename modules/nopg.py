@@ -42,6 +42,7 @@ Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -67,16 +68,21 @@ class Bandwidths:
 
 
 def select_bandwidths(observation: torch.Tensor, action: torch.Tensor,
-                      next_observation: torch.Tensor, *, state_factor: float = 1.0,
-                      action_factor: float = 1.0, next_state_factor: float = 1.0) -> Bandwidths:
-    """Cross-validated bandwidths per dimension times a factor per space (appendix B.3.2)."""
+                      next_observation: torch.Tensor, *,
+                      state_factor: float | Sequence[float] = 1.0,
+                      action_factor: float | Sequence[float] = 1.0,
+                      next_state_factor: float | Sequence[float] = 1.0) -> Bandwidths:
+    """Cross-validated bandwidths per dimension times a factor per space or per dimension
+    (appendix B.3.2)."""
     generator = torch.Generator().manual_seed(0)
-    return Bandwidths(
-        state=cross_validated_bandwidth(observation, generator=generator) * state_factor,
-        action=cross_validated_bandwidth(action, generator=generator) * action_factor,
-        next_state=cross_validated_bandwidth(next_observation, generator=generator)
-        * next_state_factor,
-    )
+
+    def chosen(samples: torch.Tensor, factor: float | Sequence[float]) -> torch.Tensor:
+        bandwidth = cross_validated_bandwidth(samples, generator=generator)
+        return bandwidth * torch.as_tensor(factor, dtype=torch.float64)
+
+    return Bandwidths(state=chosen(observation, state_factor),
+                      action=chosen(action, action_factor),
+                      next_state=chosen(next_observation, next_state_factor))
 
 
 @dataclass
@@ -103,7 +109,8 @@ class NOPGLoss(LossModule):
         gamma: discount factor in (0, 1).
         initial_states: ``[n0, obs_dim]`` samples of the initial-state distribution mu_0.
         bandwidths: the kernel bandwidths; chosen from the first dataset if ``None``.
-        state_factor, action_factor, next_state_factor: multiply the chosen bandwidths.
+        state_factor, action_factor, next_state_factor: multiply the chosen bandwidths, one
+            factor per space or one per dimension (the thesis's h_factor vectors).
         backend: ``"dense"`` (exact) or ``"sparse"`` (scalable).
         num_neighbours: neighbours per query of the sparse backend.
         policy_samples: Monte-Carlo actions per state for a stochastic actor.
@@ -131,8 +138,10 @@ class NOPGLoss(LossModule):
     out_keys = ["loss_objective"]
 
     def __init__(self, actor: TensorDictModule, *, gamma: float, initial_states: torch.Tensor,
-                 bandwidths: Bandwidths | None = None, state_factor: float = 1.0,
-                 action_factor: float = 1.0, next_state_factor: float = 1.0,
+                 bandwidths: Bandwidths | None = None,
+                 state_factor: float | Sequence[float] = 1.0,
+                 action_factor: float | Sequence[float] = 1.0,
+                 next_state_factor: float | Sequence[float] = 1.0,
                  backend: Literal["dense", "sparse"] = "dense", num_neighbours: int = 50,
                  policy_samples: int = 16, gaussian_closed_form: bool = False,
                  next_state_samples: int = 1, solver_tol: float = 1e-10,

@@ -13,7 +13,7 @@ earlier sweep into the same ``OUT`` appear in the summary too.
 Outputs of :func:`aggregate`, all in ``OUT``:
 
 * ``summary.csv``, a long table with one row per (variant, metric, step) and the columns
-  ``variant, metric, step, n, mean, std, ci95_low, ci95_high``: ``n`` is the number of
+  ``variant, metric, step, n, mean, median, std, ci95_low, ci95_high``: ``n`` is the number of
   seeds with a value at that step, ``std`` the sample standard deviation (ddof=1, empty
   for one seed) and ``ci95_*`` the bounds of the 95% Student-t interval of the mean. To get
   a curve, filter by variant and metric.
@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
+import os
 import re
 import subprocess
 import sys
@@ -47,7 +48,8 @@ from pipeline.logging import STEP, plot_learning_curves, progress, read_metrics,
 
 logger = logging.getLogger(__name__)
 
-SUMMARY_COLUMNS = ["variant", "metric", STEP, "n", "mean", "std", "ci95_low", "ci95_high"]
+SUMMARY_COLUMNS = ["variant", "metric", STEP, "n", "mean", "median", "std", "ci95_low",
+                   "ci95_high"]
 _FIELD = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _SEED_DIR = re.compile(r"seed_(-?\d+)")
 
@@ -204,16 +206,20 @@ def run_sweep(
     return summary
 
 
-def run_command(run_dir: Path, argv: list[str]) -> int:
+def run_command(run_dir: Path, argv: list[str], threads: int = 1) -> int:
     """Runs one command with its output in ``run_dir/log.txt``; returns its exit code.
 
     A ``metrics.csv`` left in ``run_dir`` by an earlier sweep is deleted first, so a run
-    that fails before logging cannot pass off old numbers as its own.
+    that fails before logging cannot pass off old numbers as its own. The run's math
+    libraries get ``threads`` threads (``OMP_NUM_THREADS``, unless the caller's environment
+    sets it): parallel runs that each spawn a thread per core slow each other down many times.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "metrics.csv").unlink(missing_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads))}
     with open(run_dir / "log.txt", "wb") as log:
-        return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log).returncode
+        return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                              env=env).returncode
 
 
 def _run_locally(
@@ -223,7 +229,9 @@ def _run_locally(
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(run_command, *command): i for i, command in enumerate(commands)}
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        futures = {pool.submit(run_command, *command, threads): i
+                   for i, command in enumerate(commands)}
         for future in as_completed(futures):
             yield futures[future], future.result()
 
@@ -283,7 +291,7 @@ def summarize(values: pd.DataFrame) -> pd.DataFrame:
     :data:`SUMMARY_COLUMNS`.
     """
     grouped = values.groupby(["variant", "metric", STEP], sort=True)["value"]
-    stats = grouped.agg(n="count", mean="mean", std="std").reset_index()
+    stats = grouped.agg(n="count", mean="mean", median="median", std="std").reset_index()
     stats["ci95_low"], stats["ci95_high"] = t_interval(
         stats["mean"].to_numpy(), stats["std"].to_numpy(), stats["n"].to_numpy()
     )

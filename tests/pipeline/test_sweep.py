@@ -17,6 +17,7 @@ from pipeline.sweep import (
     aggregate,
     main,
     parse_vary,
+    run_command,
     run_sweep,
     sweep_commands,
 )
@@ -221,6 +222,7 @@ def test_aggregate_hand_made_runs(tmp_path):
     ]
     for (_, row), stats in zip(summary.iterrows(), expected, strict=True):
         assert_row(row, stats)
+    assert summary["median"].tolist() == [3.0, 7.0, 15.0, 3.0, 5.0, 3.0, 2.5, 3.5]
 
     final = pd.read_csv(tmp_path / "final.csv")
     assert final[["variant", "metric", "step", "n"]].values.tolist() == [
@@ -305,3 +307,13 @@ def test_run_sweep_on_a_local_ray_cluster(tmp_path, recipe_importable):
         assert (tmp_path / "default" / f"seed_{seed}" / "metrics.csv").exists()
     final = summary[(summary.metric == "eval/return_mean") & (summary.step == STEPS[-1])]
     assert_row(final.iloc[0], hand_stats([30.0, 31.0]))
+
+
+def test_each_run_gets_its_share_of_threads(tmp_path, monkeypatch):
+    argv = [sys.executable, "-c", "import os; print(os.environ['OMP_NUM_THREADS'])"]
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert run_command(tmp_path / "a", argv, threads=3) == 0
+    assert (tmp_path / "a" / "log.txt").read_text().strip() == "3"
+    monkeypatch.setenv("OMP_NUM_THREADS", "5")  # the user's choice wins
+    assert run_command(tmp_path / "b", argv, threads=3) == 0
+    assert (tmp_path / "b" / "log.txt").read_text().strip() == "5"
