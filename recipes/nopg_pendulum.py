@@ -184,7 +184,6 @@ def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
             "train/return_estimate": result["return_estimate"].item(),
             "train/solver_residual": result["solver_residual"].item(),
             "eval/return_mean": returns.mean().item(),
-            "eval/return_std": 0.0,
             "time/elapsed_s": counters["elapsed_s"],
             "time/update_s": counters["update_s"] / counters["updates"],
         })
