@@ -42,6 +42,7 @@ Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -98,6 +99,46 @@ class _Problem:
     queries: torch.Tensor  # [m, ds] next-state samples (n * M, row-major) then initial states
     neighbours: torch.Tensor | None  # [m, k] sample indices (sparse) or None (dense: all)
     log_psi: torch.Tensor  # [m, k] or [m, n] unnormalised log state kernel
+    pattern: _SparsePattern | None  # where P's entries sit (sparse backend)
+
+
+@dataclass
+class _SparsePattern:
+    """The policy-independent sparsity pattern of P and of its transpose, as CSR indices.
+
+    P has ``w = M k`` entries per row (row-major: ``values.flatten()``); P^T holds the same
+    values reordered by ``order`` (a stable sort by column), so both products with P and with
+    P^T are CSR matrix-vector products rebuilt from the values alone at each update.
+    """
+
+    columns: torch.Tensor  # [n, w] column of each entry of P
+    crow: torch.Tensor  # [n + 1]
+    order: torch.Tensor  # [n w] entries of P in the row-major order of P^T
+    crow_t: torch.Tensor  # [n + 1]
+    columns_t: torch.Tensor  # [n w]
+
+    @classmethod
+    def from_columns(cls, columns: torch.Tensor) -> _SparsePattern:
+        n, width = columns.shape
+        flat = columns.flatten()  # [n w]
+        order = torch.argsort(flat, stable=True)
+        counts = torch.bincount(flat, minlength=n)  # [n] entries per column of P
+        crow_t = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
+        rows = torch.arange(n).repeat_interleave(width)  # [n w]
+        return cls(columns=columns, crow=torch.arange(0, n * width + 1, width), order=order,
+                   crow_t=crow_t, columns_t=rows[order])
+
+    def matrices(self, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """P and P^T as sparse CSR tensors, from the ``[n, w]`` values of P's rows."""
+        n = values.shape[0]
+        flat = values.flatten()
+        with warnings.catch_warnings():  # torch calls its CSR support "beta", once per process
+            warnings.simplefilter("ignore", UserWarning)
+            p = torch.sparse_csr_tensor(self.crow, self.columns.flatten(), flat, (n, n),
+                                        check_invariants=False)
+            p_t = torch.sparse_csr_tensor(self.crow_t, self.columns_t, flat[self.order], (n, n),
+                                          check_invariants=False)
+        return p, p_t
 
 
 class NOPGLoss(LossModule):
@@ -144,7 +185,7 @@ class NOPGLoss(LossModule):
                  next_state_factor: float | Sequence[float] = 1.0,
                  backend: Literal["dense", "sparse"] = "dense", num_neighbours: int = 50,
                  policy_samples: int = 16, gaussian_closed_form: bool = False,
-                 next_state_samples: int = 1, solver_tol: float = 1e-10,
+                 next_state_samples: int = 1, solver_tol: float = 1e-8,
                  solver_max_iter: int = 1000, seed: int = 0) -> None:
         super().__init__()
         if not 0 < gamma < 1:
@@ -248,17 +289,19 @@ class NOPGLoss(LossModule):
         queries = torch.cat([next_queries, self.initial_states])  # [m, ds]
         states = observation.to(torch.float64)
         if self.backend == "dense":
-            neighbours = None
+            neighbours, pattern = None, None
             log_psi = -0.5 * scaled_sq_distances(queries, states, bandwidths.state)  # [m, n]
         else:
             neighbours, log_psi = _nearest(queries, states, bandwidths.state,
                                            min(self.num_neighbours, n))
+            next_neighbours = neighbours[: n * self.next_state_samples]
+            pattern = _SparsePattern.from_columns(next_neighbours.reshape(n, -1))
         self._problem = _Problem(
             fingerprint=fingerprint, bandwidths=bandwidths, states=states,
             actions=action.to(torch.float64),
             rewards=reward.to(torch.float64),
             discounts=(~terminated).to(torch.float64) * self.gamma,
-            queries=queries, neighbours=neighbours, log_psi=log_psi)
+            queries=queries, neighbours=neighbours, log_psi=log_psi, pattern=pattern)
         self._warm_start = None
         return self._problem
 
@@ -323,11 +366,6 @@ class NOPGLoss(LossModule):
             rows = next_weights.reshape(n, m_samples * next_weights.shape[-1]) / m_samples
         return problem.discounts[:, None] * rows
 
-    def _row_columns(self, problem: _Problem) -> torch.Tensor:
-        """Column index of every stored entry of P (sparse backend): ``[n, M k]``."""
-        n = problem.rewards.shape[0]
-        return problem.neighbours[: n * self.next_state_samples].reshape(n, -1)
-
     def _initial_weights(self, problem: _Problem, initial_weights: torch.Tensor) -> torch.Tensor:
         """eps_0: the mean responsibilities over the initial states, ``[n]``."""
         n = problem.rewards.shape[0]
@@ -339,17 +377,10 @@ class NOPGLoss(LossModule):
         return eps0 / initial_weights.shape[0]
 
     def _p_matvec(self, problem: _Problem, p_rows: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``P x``, differentiable in ``p_rows``."""
         if problem.neighbours is None:
             return p_rows @ x
-        return (p_rows * x[self._row_columns(problem)]).sum(-1)
-
-    def _pt_matvec(self, problem: _Problem, p_rows: torch.Tensor,
-                   x: torch.Tensor) -> torch.Tensor:
-        if problem.neighbours is None:
-            return p_rows.T @ x
-        columns = self._row_columns(problem)
-        return torch.zeros_like(x).index_add(0, columns.flatten(),
-                                             (p_rows * x[:, None]).flatten())
+        return (p_rows * x[problem.pattern.columns]).sum(-1)
 
     def _solve(self, problem: _Problem, p_rows: torch.Tensor,
                eps0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
@@ -363,10 +394,11 @@ class NOPGLoss(LossModule):
             residual = max(_relative_residual(lam @ q, r), _relative_residual(lam.T @ mu, eps0))
             return q, mu, residual
         q0, mu0 = self._warm_start or (None, None)
-        q_result = bicgstab(lambda x: x - self._p_matvec(problem, p_rows, x), r, x0=q0,
-                            tol=self.solver_tol, max_iter=self.solver_max_iter)
-        mu_result = bicgstab(lambda x: x - self._pt_matvec(problem, p_rows, x), eps0, x0=mu0,
-                             tol=self.solver_tol, max_iter=self.solver_max_iter)
+        p, p_t = problem.pattern.matrices(p_rows)
+        q_result = bicgstab(lambda x: x - p @ x, r, x0=q0, tol=self.solver_tol,
+                            max_iter=self.solver_max_iter)
+        mu_result = bicgstab(lambda x: x - p_t @ x, eps0, x0=mu0, tol=self.solver_tol,
+                             max_iter=self.solver_max_iter)
         self._warm_start = (q_result.x, mu_result.x)
         return (q_result.x, mu_result.x,
                 max(q_result.relative_residual, mu_result.relative_residual))

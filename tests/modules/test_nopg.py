@@ -305,3 +305,16 @@ def test_bad_arguments_are_refused(kwargs, message):
     arguments = dict(gamma=0.9, initial_states=torch.zeros(2, 2)) | kwargs
     with pytest.raises(ValueError, match=message):
         NOPGLoss(deterministic_actor(), **arguments)
+
+
+def test_sparse_backend_with_several_next_state_samples_matches_dense():
+    """M > 1 puts repeated neighbours in a row of P: the CSR products must still sum them."""
+    data, s0 = random_problem(n=60, seed=14)
+    actor = deterministic_actor(seed=15)
+    kwargs = dict(gamma=0.9, initial_states=s0, bandwidths=BANDWIDTHS, next_state_samples=3)
+    dense = NOPGLoss(actor, **kwargs)(data)
+    sparse = NOPGLoss(actor, backend="sparse", num_neighbours=60, solver_tol=1e-13,
+                      **kwargs)(data)
+    torch.testing.assert_close(sparse["return_estimate"], dense["return_estimate"],
+                               rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(sparse["mu"], dense["mu"], rtol=1e-8, atol=1e-10)
