@@ -177,8 +177,8 @@ def _add_field(group: argparse._ArgumentGroup, f: dataclasses.Field, hint: Any,
     default_text = f"default: {f.default!r}"
     if preset_values:
         default_text += "; " + ", ".join(f"{k}: {v!r}" for k, v in preset_values.items())
-    kwargs: dict[str, Any] = {"dest": f.name, "default": None,
-                              "help": f"{f.metadata.get('help', '')} ({default_text})"}
+    help_text = f"{f.metadata.get('help', '')} ({default_text})".replace("%", "%%")  # argparse
+    kwargs: dict[str, Any] = {"dest": f.name, "default": None, "help": help_text}
     base, optional = _unwrap_optional(hint)
     if typing.get_origin(base) is Literal:
         kwargs["choices"] = typing.get_args(base)

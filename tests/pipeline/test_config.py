@@ -25,6 +25,7 @@ class ToyConfig(RecipeConfig):
     double_dqn: bool = param(True, "Double DQN.")
     loss: Literal["l2", "huber"] = param("l2", "Loss function.")
     max_steps: int | None = param(None, "Optional cap.")
+    quantile: float = param(0.95, "Interval level, 95% by default.")
 
     def validate(self) -> None:
         require(self.lr > 0, f"lr must be > 0, got {self.lr}")
