@@ -1,0 +1,580 @@
+"""NOPG benchmark: time per policy update and peak memory against the dataset size n.
+
+For each setting (backend, n) a fresh worker process (``python -m recipes.bench_nopg --worker
+SPEC RESULT``) builds ``NOPGLoss`` on a Pendulum dataset of n transitions with the thesis'
+pendulum policy (a 3-50-1 ReLU MLP, tanh output scaled by 2, deterministic: NOPG-D), then:
+
+1. times the policy-independent preparation (bandwidth cross-validation, state-kernel
+   distances or nearest neighbours), which the loss caches for the dataset;
+2. runs ``warmup`` policy updates, then up to ``repeats`` timed ones (forward, backward and an
+   Adam step of the actor), stopping early after ``min_repeats`` once ``time_budget_s`` of
+   timed updates is spent; it reports their median and interquartile range, the forward and
+   backward parts, and (sparse backend) the BiCGSTAB iterations of both solves;
+3. reports the peak resident memory (``ru_maxrss``) after the preparation and after the
+   updates, absolute and as the increase over the idle worker (imports and actor only).
+
+Initial states: the bottom state (theta = pi, at rest; the swing-up task), or
+``num_initial_states`` observations drawn from the dataset. On the random-agent datasets the
+bottom state gives an initial-state weight vector eps_0 with a handful of non-zeros, and
+BiCGSTAB (shadow residual = the initial residual) breaks down on ``Lambda^T mu = eps_0`` in
+its first iterations, so the ``paper`` preset draws the initial states from the data.
+
+Datasets: n = 2 k^2 is the k x k uniform grid of the thesis (two torques; 450 = 15 x 15 x 2),
+any other n the random-agent dataset; ``--dataset`` forces one. They are generated once into
+``OUT/datasets/`` and shared by both backends.
+
+Outputs in ``--out``: ``bench.csv`` (one row per setting, every figure), ``metrics.csv`` (step
+= setting index; ``n``, ``backend`` (0 dense, 1 sparse) and ``dense/...`` or ``sparse/...``
+columns), ``config.json``, ``bench_nopg.png`` (time per update against n, log-log, with the
+targets) and a printed table. ``--resume`` skips the settings already done. Timings depend on
+the machine's load: every row records the load average, and ``torch_threads`` (0 = torch's
+default) is reported as used.
+
+Run ``python -m recipes.bench_nopg --help`` for every option; ``--preset smoke`` takes seconds,
+``default`` a few minutes, ``paper`` adds the sparse backend at n = 10^4 and 10^5.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import hashlib
+import io
+import json
+import math
+import os
+import pstats
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import pandas as pd
+import torch
+
+from pipeline.checkpoint import load_checkpoint, save_checkpoint
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require, write_text_atomic
+from pipeline.logging import CSVLogger, progress
+from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.bench_nopg"
+BENCH_FILE = "bench.csv"
+PLOT_FILE = "bench_nopg.png"
+WORKER_FLAG = "--worker"
+BACKEND_CODES = {"dense": 0, "sparse": 1}
+#: The issue's targets: seconds per update at n (either backend), and at n = 10^5 (sparse) also
+#: the peak memory.
+UPDATE_TARGETS_S = {800: 0.01, 3200: 0.05, 100_000: 2.0}
+RSS_TARGETS_MIB = {100_000: 4096.0}
+#: The thesis' swing-up starts at the bottom: theta = pi, theta_dot = 0 as (cos, sin, theta_dot).
+INITIAL_STATE = (-1.0, 0.0, 0.0)
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass(frozen=True)
+class BenchNOPGConfig(RecipeConfig):
+    backends: tuple[str, ...] = param(("dense", "sparse"), "Backends to run: dense, sparse.")
+    dense_sizes: tuple[int, ...] = param((200, 450, 800, 1800, 3200),
+                                         "Dataset sizes n for the dense backend.")
+    sparse_sizes: tuple[int, ...] = param((200, 450, 800, 1800, 3200),
+                                          "Dataset sizes n for the sparse backend.")
+    dataset: Literal["auto", "grid", "random"] = param(
+        "auto", "auto: the uniform grid where n = 2 k^2, else the random agent.")
+    initial_states: Literal["bottom", "dataset"] = param(
+        "bottom", "mu_0: the bottom state (swing-up), or num_initial_states observations drawn "
+                  "from the dataset.")
+    num_initial_states: int = param(100, "Initial states drawn with initial_states=dataset.")
+    num_neighbours: int = param(50, "Neighbours per query of the sparse backend (k).")
+    gamma: float = param(0.97, "Discount factor.")
+    state_factor: float = param(1.0, "Factor on the cross-validated state bandwidths.")
+    action_factor: float = param(1.0, "Factor on the cross-validated action bandwidth.")
+    solver_tol: float | None = param(None, "BiCGSTAB relative tolerance (sparse backend); "
+                                           "None: NOPGLoss's default.")
+    solver_max_iter: int | None = param(None, "BiCGSTAB iteration limit (sparse backend); "
+                                              "None: NOPGLoss's default.")
+    hidden: int = param(50, "Hidden units of the policy (3-hidden-1 ReLU MLP).")
+    lr: float = param(1e-2, "Adam learning rate of the policy.")
+    warmup: int = param(3, "Untimed policy updates before the timed ones.")
+    repeats: int = param(20, "Timed policy updates (at most).")
+    min_repeats: int = param(5, "Timed updates done even past time_budget_s.")
+    time_budget_s: float = param(30.0, "Timed updates stop after this much time (past "
+                                       "min_repeats).")
+    torch_threads: int = param(0, "torch.set_num_threads in the workers; 0 keeps torch's "
+                                  "default.")
+    worker_timeout_s: float = param(3600.0, "A worker running longer fails its setting.")
+    profile: bool = param(False, "Profile one extra update per setting (cProfile and "
+                                 "torch.profiler) into OUT/profiles/.")
+
+    def validate(self) -> None:
+        require(len(self.backends) >= 1 and set(self.backends) <= set(BACKEND_CODES)
+                and len(set(self.backends)) == len(self.backends),
+                f"backends must be distinct values of {tuple(BACKEND_CODES)}, got {self.backends}")
+        sizes = self.dense_sizes + self.sparse_sizes
+        require(len(sizes) >= 1, "give at least one dataset size")
+        require(all(n >= 2 for n in sizes), f"dataset sizes must be >= 2, got {sizes}")
+        for name in ("dense_sizes", "sparse_sizes"):
+            values = getattr(self, name)
+            require(len(set(values)) == len(values), f"{name} has repeated sizes: {values}")
+        if self.dataset == "grid":
+            require(all(_grid_side(n) is not None for n in sizes),
+                    f"dataset=grid needs every n = 2 k^2 with k >= 2, got {sizes}")
+        for name in ("num_initial_states", "num_neighbours", "hidden"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.min_repeats >= 2, f"min_repeats must be >= 2 (for the IQR), got "
+                f"{self.min_repeats}")
+        require(self.warmup >= 0, f"warmup must be >= 0, got {self.warmup}")
+        require(self.min_repeats <= self.repeats, "min_repeats must be <= repeats")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        for name in ("state_factor", "action_factor", "lr", "time_budget_s",
+                     "worker_timeout_s"):
+            require(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
+        require(self.solver_tol is None or self.solver_tol > 0, "solver_tol must be > 0")
+        require(self.solver_max_iter is None or self.solver_max_iter >= 1,
+                "solver_max_iter must be >= 1")
+        require(self.torch_threads >= 0, "torch_threads must be >= 0")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(dense_sizes=(200,), sparse_sizes=(200, 450), warmup=1, repeats=3,
+                  min_repeats=3),
+    "default": {},
+    # The random-agent datasets (n = 10^4, 10^5) need initial states among the data: from the
+    # bottom state, BiCGSTAB breaks down on the adjoint system (see the module docstring).
+    "paper": dict(sparse_sizes=(200, 450, 800, 1800, 3200, 10_000, 100_000),
+                  initial_states="dataset", repeats=30, time_budget_s=120.0),
+}
+
+
+# --------------------------------------------------------------------------- settings
+
+
+@dataclass(frozen=True)
+class Setting:
+    index: int
+    backend: Literal["dense", "sparse"]
+    n: int
+
+
+def settings_of(config: BenchNOPGConfig) -> list[Setting]:
+    """The settings in run order: dense sizes ascending, then sparse sizes ascending."""
+    pairs = [(backend, n) for backend in ("dense", "sparse") if backend in config.backends
+             for n in sorted(getattr(config, f"{backend}_sizes"))]
+    return [Setting(i, backend, n) for i, (backend, n) in enumerate(pairs)]
+
+
+def _grid_side(n: int) -> int | None:
+    """k with n = 2 k^2 (two torques on a k x k state grid), or None."""
+    if n % 2:
+        return None
+    k = math.isqrt(n // 2)
+    return k if k >= 2 and 2 * k * k == n else None
+
+
+def dataset_source(config: BenchNOPGConfig, n: int) -> str:
+    if config.dataset == "auto":
+        return "grid" if _grid_side(n) is not None else "random"
+    return config.dataset
+
+
+def dataset_path(out: Path, config: BenchNOPGConfig, n: int) -> Path:
+    """The cached dataset of size n (generated on first use, shared by both backends)."""
+    from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid, save_dataset
+
+    source = dataset_source(config, n)
+    path = out / "datasets" / f"{source}_n{n}_seed{config.seed}"
+    if not path.is_dir():
+        if source == "grid":
+            side = _grid_side(n)
+            data = pendulum_uniform_grid(side, side)
+        else:
+            data = pendulum_random_agent(n, seed=config.seed)
+        save_dataset(data, path)
+    return path
+
+
+# --------------------------------------------------------------------------- worker
+
+
+class PendulumPolicy(torch.nn.Module):
+    """The thesis' pendulum policy: ``2 tanh(MLP(s))``, a 3-hidden-1 ReLU MLP."""
+
+    def __init__(self, obs_dim: int = 3, hidden: int = 50, max_torque: float = 2.0) -> None:
+        super().__init__()
+        self.net = torch.nn.Sequential(torch.nn.Linear(obs_dim, hidden), torch.nn.ReLU(),
+                                       torch.nn.Linear(hidden, 1))
+        self.max_torque = max_torque
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.max_torque * torch.tanh(self.net(observation))
+
+
+def worker_spec(config: BenchNOPGConfig, setting: Setting, data: Path,
+                profile_dir: Path | None) -> dict[str, Any]:
+    """What a worker needs (JSON-ready)."""
+    return {"backend": setting.backend, "n": setting.n, "dataset": str(data),
+            "seed": config.seed, "initial_states": config.initial_states,
+            "num_initial_states": config.num_initial_states, "gamma": config.gamma,
+            "state_factor": config.state_factor,
+            "action_factor": config.action_factor, "num_neighbours": config.num_neighbours,
+            "solver_tol": config.solver_tol, "solver_max_iter": config.solver_max_iter,
+            "hidden": config.hidden, "lr": config.lr, "warmup": config.warmup,
+            "repeats": config.repeats, "min_repeats": config.min_repeats,
+            "time_budget_s": config.time_budget_s, "torch_threads": config.torch_threads,
+            "profile_dir": None if profile_dir is None else str(profile_dir)}
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far (``ru_maxrss``), in MiB."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes / KiB
+
+
+def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
+    """One setting: preparation, warm-up and timed updates, memory. Returns the figures.
+
+    Meant to run in a fresh process (so that ``ru_maxrss`` is this setting's alone); the test
+    calls it in-process.
+    """
+    from tensordict.nn import TensorDictModule
+
+    import modules.nopg as nopg
+    from pipeline.datasets import load_dataset
+
+    code = code_version(nopg)
+    if spec["torch_threads"] > 0:
+        torch.set_num_threads(spec["torch_threads"])
+    torch.manual_seed(spec["seed"])
+    policy = PendulumPolicy(hidden=spec["hidden"])
+    actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
+    optimizer = torch.optim.Adam(actor.parameters(), lr=spec["lr"])
+    rss_idle = peak_rss_mib()
+
+    data = load_dataset(spec["dataset"])
+    if data.shape[0] != spec["n"]:
+        raise RuntimeError(f"{spec['dataset']} holds {data.shape[0]} transitions, "
+                           f"expected {spec['n']}")
+    loss = nopg.NOPGLoss(
+        actor, gamma=spec["gamma"], initial_states=initial_states_of(spec, data),
+        state_factor=spec["state_factor"], action_factor=spec["action_factor"],
+        backend=spec["backend"], num_neighbours=spec["num_neighbours"],
+        seed=spec["seed"], **{name: spec[name] for name in ("solver_tol", "solver_max_iter")
+                              if spec[name] is not None})
+
+    # Count BiCGSTAB iterations: NOPGLoss calls the module-level name at each solve.
+    iterations: list[int] = []
+    real_bicgstab = nopg.bicgstab
+
+    def counting_bicgstab(*args, **kwargs):
+        result = real_bicgstab(*args, **kwargs)
+        iterations.append(result.iterations)
+        return result
+
+    nopg.bicgstab = counting_bicgstab
+    try:
+        cpu_start, start = time.process_time(), time.perf_counter()
+        loss._prepare(data)  # the policy-independent part, cached for later calls on `data`
+        prepare_s = time.perf_counter() - start
+        prepare_cpu_s = time.process_time() - cpu_start
+        rss_prepare = peak_rss_mib()
+
+        def update() -> tuple[float, float, float, TensorDictModule]:
+            iterations.clear()
+            c0, t0 = time.process_time(), time.perf_counter()
+            out = loss(data)
+            t1 = time.perf_counter()
+            optimizer.zero_grad()
+            out["loss_objective"].backward()
+            optimizer.step()
+            t2, c2 = time.perf_counter(), time.process_time()
+            return t1 - t0, t2 - t1, c2 - c0, out
+
+        for _ in range(spec["warmup"]):
+            update()
+        before = torch.cat([p.detach().flatten().clone() for p in actor.parameters()])
+        forward_s, backward_s, cpu_s, iters_q, iters_mu, residuals, returns = ([] for _ in
+                                                                                range(7))
+        while len(forward_s) < spec["repeats"]:
+            fwd, bwd, cpu, out = update()
+            forward_s.append(fwd)
+            backward_s.append(bwd)
+            cpu_s.append(cpu)
+            residuals.append(float(out["solver_residual"]))
+            returns.append(float(out["return_estimate"]))
+            if len(iterations) == 2:
+                iters_q.append(iterations[0])
+                iters_mu.append(iterations[1])
+            if (len(forward_s) >= spec["min_repeats"]
+                    and sum(forward_s) + sum(backward_s) >= spec["time_budget_s"]):
+                break
+        after = torch.cat([p.detach().flatten() for p in actor.parameters()])
+        rss_peak = peak_rss_mib()
+        if spec["profile_dir"] is not None:
+            _profile_one_update(update, Path(spec["profile_dir"]),
+                                f"{spec['backend']}_n{spec['n']}")
+    finally:
+        nopg.bicgstab = real_bicgstab
+
+    update_s = [f + b for f, b in zip(forward_s, backward_s, strict=True)]
+    q25, _, q75 = statistics.quantiles(update_s, n=4, method="inclusive")
+    return {
+        "code_sha": code,
+        "solver_tol": loss.solver_tol, "solver_max_iter": loss.solver_max_iter,
+        "torch_threads": torch.get_num_threads(),
+        "prepare_s": prepare_s,
+        "prepare_cpu_s": prepare_cpu_s,
+        "update_median_s": statistics.median(update_s),
+        "update_q25_s": q25, "update_q75_s": q75, "update_iqr_s": q75 - q25,
+        "update_min_s": min(update_s),
+        "forward_median_s": statistics.median(forward_s),
+        "backward_median_s": statistics.median(backward_s),
+        "update_cpu_median_s": statistics.median(cpu_s),
+        "repeats_done": len(update_s),
+        "bicgstab_iters_q": statistics.median(iters_q) if iters_q else math.nan,
+        "bicgstab_iters_mu": statistics.median(iters_mu) if iters_mu else math.nan,
+        "solver_residual_max": max(residuals),
+        "return_estimate_first": returns[0], "return_estimate_last": returns[-1],
+        "param_change": float(torch.linalg.vector_norm(after - before)),
+        "rss_idle_mib": rss_idle,
+        "peak_rss_prepare_mib": rss_prepare,
+        "peak_rss_mib": rss_peak,
+        "peak_rss_increase_mib": rss_peak - rss_idle,
+    }
+
+
+def code_version(nopg_module) -> str:
+    """A short hash of the NOPG sources the worker imported (nopg, kernels, linear_solvers).
+
+    The modules change while they are optimised; this tells which version a row measured.
+    """
+    folder = Path(nopg_module.__file__).parent
+    digest = hashlib.sha256()
+    for name in ("nopg.py", "kernels.py", "linear_solvers.py"):
+        digest.update((folder / name).read_bytes())
+    return digest.hexdigest()[:12]
+
+
+def initial_states_of(spec: dict[str, Any], data) -> torch.Tensor:
+    """``[n0, 3]``: the bottom state, or observations of the dataset drawn without replacement."""
+    if spec["initial_states"] == "bottom":
+        return torch.tensor([INITIAL_STATE])
+    generator = torch.Generator().manual_seed(spec["seed"])
+    observations = data["observation"]
+    chosen = torch.randperm(observations.shape[0], generator=generator)
+    return observations[chosen[: spec["num_initial_states"]]]
+
+
+def _profile_one_update(update, folder: Path, name: str) -> None:
+    """One more update under cProfile, then one under torch.profiler; text reports."""
+    folder.mkdir(parents=True, exist_ok=True)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    update()
+    profiler.disable()
+    text = io.StringIO()
+    stats = pstats.Stats(profiler, stream=text).sort_stats("cumulative")
+    stats.print_stats(40)
+    stats.sort_stats("tottime").print_stats(25)
+    (folder / f"{name}_cprofile.txt").write_text(text.getvalue())
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU],
+                                record_shapes=True) as prof:
+        update()
+    table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
+    (folder / f"{name}_torch.txt").write_text(table)
+
+
+def _worker_main(argv: Sequence[str]) -> None:
+    spec_path, result_path = argv
+    spec = json.loads(Path(spec_path).read_text())
+    write_text_atomic(Path(result_path), json.dumps(run_worker(spec)) + "\n")
+
+
+# --------------------------------------------------------------------------- parent
+
+
+def run_setting(config: BenchNOPGConfig, setting: Setting, out: Path) -> dict[str, Any]:
+    """Run one setting in a fresh worker process; a failure is recorded, not raised."""
+    data = dataset_path(out, config, setting.n)
+    work = out / "workers"
+    work.mkdir(exist_ok=True)
+    stem = f"{setting.index:02d}_{setting.backend}_n{setting.n}"
+    spec_path, result_path = work / f"{stem}.spec.json", work / f"{stem}.result.json"
+    result_path.unlink(missing_ok=True)
+    profile_dir = out / "profiles" if config.profile else None
+    write_text_atomic(spec_path, json.dumps(worker_spec(config, setting, data, profile_dir)))
+    row: dict[str, Any] = {"setting": setting.index, "backend": setting.backend, "n": setting.n,
+                           "dataset": dataset_source(config, setting.n),
+                           "num_neighbours": (config.num_neighbours
+                                              if setting.backend == "sparse" else math.nan),
+                           "load_avg_1m_before": os.getloadavg()[0]}
+    start = time.perf_counter()
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", RECIPE, WORKER_FLAG, str(spec_path), str(result_path)],
+            cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=config.worker_timeout_s)
+        error = "" if done.returncode == 0 else (
+            f"exit code {done.returncode}: {done.stderr.strip()[-2000:]}")
+    except subprocess.TimeoutExpired:
+        error = f"timed out after {config.worker_timeout_s:g} s"
+    row["worker_wall_s"] = time.perf_counter() - start
+    row["load_avg_1m_after"] = os.getloadavg()[0]
+    if not error and result_path.is_file():
+        row.update(json.loads(result_path.read_text()))
+        row["ok"], row["error"] = 1, ""
+    else:
+        row["ok"], row["error"] = 0, error or "the worker wrote no result"
+    row.update(_targets(row))
+    return row
+
+
+def _targets(row: dict[str, Any]) -> dict[str, float]:
+    n, update = row["n"], row.get("update_median_s", math.nan)
+    target_s = UPDATE_TARGETS_S.get(n, math.nan)
+    target_mib = RSS_TARGETS_MIB.get(n, math.nan)
+    return {"target_update_s": target_s,
+            "meets_update_target": (float(update <= target_s)
+                                    if not math.isnan(target_s) and row["ok"] else math.nan),
+            "target_rss_mib": target_mib,
+            "meets_rss_target": (float(row["peak_rss_mib"] <= target_mib)
+                                 if not math.isnan(target_mib) and row["ok"] else math.nan)}
+
+
+METRIC_FIELDS = ("prepare_s", "update_median_s", "update_iqr_s", "forward_median_s",
+                 "backward_median_s", "update_cpu_median_s", "peak_rss_mib",
+                 "peak_rss_increase_mib", "bicgstab_iters_q", "bicgstab_iters_mu")
+
+
+def metrics_row(row: dict[str, Any], elapsed_s: float) -> dict[str, float]:
+    """The metrics.csv row of a setting: n, backend code, that backend's column group."""
+    metrics = {"n": row["n"], "backend": BACKEND_CODES[row["backend"]],
+               f"{row['backend']}/ok": row["ok"]}
+    for name in METRIC_FIELDS:
+        metrics[f"{row['backend']}/{name}"] = row.get(name, math.nan)
+    metrics["time/elapsed_s"] = elapsed_s
+    return metrics
+
+
+def write_bench(rows: list[dict[str, Any]], path: Path) -> None:
+    write_text_atomic(path, pd.DataFrame(rows).to_csv(index=False))
+
+
+def plot_bench(bench: pd.DataFrame, out_png: Path) -> Path:
+    """Median time per update against n, log-log, per backend (IQR as error bars), targets."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    ok = bench[bench["ok"] == 1] if "ok" in bench else bench
+    for backend, marker in (("dense", "o"), ("sparse", "s")):
+        part = ok[ok["backend"] == backend].sort_values("n")
+        if part.empty:
+            continue
+        error = [part["update_median_s"] - part["update_q25_s"],
+                 part["update_q75_s"] - part["update_median_s"]]
+        label = (backend if backend == "dense"
+                 else f"sparse (k={int(part['num_neighbours'].iloc[0])})")
+        ax.errorbar(part["n"], part["update_median_s"], yerr=error, marker=marker, capsize=3,
+                    label=label)
+    targets_n = list(UPDATE_TARGETS_S)
+    ax.scatter(targets_n, [UPDATE_TARGETS_S[n] for n in targets_n], marker="*", s=160,
+               color="red", zorder=5, label="target (s per update)")
+    for n in targets_n:
+        ax.annotate(f"{UPDATE_TARGETS_S[n]:g} s", (n, UPDATE_TARGETS_S[n]),
+                    textcoords="offset points", xytext=(6, -12), color="red")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("dataset size n (transitions)")
+    ax.set_ylabel("time per policy update (s), median and IQR")
+    ax.set_title(f"NOPG-D policy update (forward, backward, Adam), "
+                 f"{int(ok['torch_threads'].iloc[0]) if len(ok) else '?'} torch threads")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.savefig(out_png, format="png", dpi=120)
+    return out_png
+
+
+def format_table(bench: pd.DataFrame) -> str:
+    lines = [f"{'backend':>7} {'n':>7} {'prep s':>8} {'update s':>9} {'IQR s':>8} "
+             f"{'fwd s':>8} {'bwd s':>8} {'cpu s':>8} {'iters q/mu':>10} {'peak MiB':>9} "
+             f"{'+MiB':>8} {'target':>7}"]
+    for row in bench.to_dict("records"):
+        if not row["ok"]:
+            lines.append(f"{row['backend']:>7} {row['n']:>7} FAILED: {row['error'][-200:]}")
+            continue
+        iters = ("-" if math.isnan(row["bicgstab_iters_q"])
+                 else f"{row['bicgstab_iters_q']:g}/{row['bicgstab_iters_mu']:g}")
+        target = ""
+        if not math.isnan(row["target_update_s"]):
+            target = f"{row['target_update_s']:g}" + (
+                " ok" if row["meets_update_target"] == 1 else " no")
+        lines.append(
+            f"{row['backend']:>7} {row['n']:>7} {row['prepare_s']:8.3f} "
+            f"{row['update_median_s']:9.4f} {row['update_iqr_s']:8.4f} "
+            f"{row['forward_median_s']:8.4f} {row['backward_median_s']:8.4f} "
+            f"{row['update_cpu_median_s']:8.4f} {iters:>10} "
+            f"{row['peak_rss_mib']:9.1f} {row['peak_rss_increase_mib']:8.1f} {target:>7}")
+    return "\n".join(lines)
+
+
+def bench(config: BenchNOPGConfig, run: Run) -> pd.DataFrame:
+    """Run every setting not done yet; write the outputs; return the bench table."""
+    out = prepare_run_dir(run, RECIPE)
+    settings = settings_of(config)
+    counters = {"done": 0, "elapsed_s": 0.0}
+    rows: list[dict[str, Any]] = []
+    if run.resume:
+        counters = load_checkpoint(out / CHECKPOINT_FILE, {})
+        if counters["done"] and (out / BENCH_FILE).is_file():
+            previous = pd.read_csv(out / BENCH_FILE, keep_default_na=False, na_values=[""],
+                                   dtype={"code_sha": str, "error": str})
+            rows = previous[previous["setting"] < counters["done"]].to_dict("records")
+        if len(rows) != counters["done"]:
+            raise RuntimeError(f"--resume: {out / BENCH_FILE} holds {len(rows)} of the "
+                               f"{counters['done']} settings the checkpoint says are done")
+    logger = CSVLogger(out / METRICS_FILE,
+                       resume_step=counters["done"] - 1 if run.resume else None)
+    bar = progress(total=len(settings), enabled=run.progress, desc="bench_nopg")
+    bar.update(counters["done"])
+    start = time.perf_counter() - counters["elapsed_s"]
+    for setting in settings[counters["done"]:]:
+        bar.set_postfix(backend=setting.backend, n=setting.n)
+        row = run_setting(config, setting, out)
+        rows.append(row)
+        write_bench(rows, out / BENCH_FILE)
+        counters = {"done": setting.index + 1, "elapsed_s": time.perf_counter() - start}
+        logger.log(setting.index, metrics_row(row, counters["elapsed_s"]))
+        save_checkpoint(out / CHECKPOINT_FILE, {}, counters)
+        bar.update(1)
+    bar.close()
+    logger.close()
+    table = pd.DataFrame(rows)
+    plot_bench(table, out / PLOT_FILE)
+    return table
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame | None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == [WORKER_FLAG]:
+        _worker_main(argv[1:])
+        return None
+    run = parse_cli(BenchNOPGConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/bench_nopg")
+    table = bench(run.config, run)
+    print(format_table(table))
+    ok = table[table["ok"] == 1]
+    threads = sorted(set(ok["torch_threads"].astype(int))) if len(ok) else []
+    versions = sorted(set(ok["code_sha"])) if len(ok) else []
+    load = os.getloadavg()
+    print(f"{len(ok)}/{len(table)} settings ok, NOPG sources {versions}, torch threads "
+          f"{threads}, load average "
+          f"{load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; targets: "
+          + ", ".join(f"{t:g} s at n={n}" for n, t in UPDATE_TARGETS_S.items())
+          + f", {RSS_TARGETS_MIB[100_000]:g} MiB at n=100000 (sparse); outputs in {run.out}")
+    return table
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
