@@ -28,13 +28,15 @@ class SolverError(RuntimeError):
 
 
 def bicgstab(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
-             x0: torch.Tensor | None = None, tol: float = 1e-10,
-             max_iter: int = 1000) -> SolveResult:
+             x0: torch.Tensor | None = None, tol: float = 1e-10, max_iter: int = 1000,
+             max_restarts: int = 20) -> SolveResult:
     """Solve ``A x = b`` for a non-singular, possibly non-symmetric ``A`` given as ``matvec``.
 
     ``b [n]``; ``x0`` is the warm start (zeros by default). Stops when the relative residual
-    is below ``tol``; raises :class:`SolverError` after ``max_iter`` iterations or a
-    breakdown, with the residual reached, rather than return an unconverged answer.
+    is below ``tol``. A breakdown (the shadow residual orthogonal to the residual) restarts the
+    iteration with the current residual as the shadow, at most ``max_restarts`` times. Raises
+    :class:`SolverError` after ``max_iter`` iterations or too many breakdowns, with the
+    residual reached, rather than return an unconverged answer.
     """
     b_norm = torch.linalg.vector_norm(b)
     if b_norm == 0:
@@ -44,6 +46,7 @@ def bicgstab(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
     r_hat = r.clone()
     rho = alpha = omega = torch.ones((), dtype=b.dtype)
     v = p = torch.zeros_like(b)
+    restarts = 0
     for iteration in range(max_iter + 1):
         residual = float(torch.linalg.vector_norm(r) / b_norm)
         if residual <= tol:
@@ -51,9 +54,18 @@ def bicgstab(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
         if iteration == max_iter:
             break
         rho_next = torch.dot(r_hat, r)
-        if rho_next == 0 or omega == 0:
-            raise SolverError(f"BiCGSTAB broke down at iteration {iteration} "
-                              f"(relative residual {residual:.3e})")
+        if rho_next == 0 or omega == 0 or not torch.isfinite(rho_next):
+            # Breakdown: the shadow residual became orthogonal to the residual (a sparse
+            # right-hand side whose support the matrix moves away). Restart from here with
+            # the current residual as the shadow, for which r_hat . r = ||r||^2 > 0.
+            restarts += 1
+            if restarts > max_restarts:
+                raise SolverError(f"BiCGSTAB broke down {restarts} times, last at iteration "
+                                  f"{iteration} (relative residual {residual:.3e})")
+            r_hat = r.clone()
+            rho = alpha = omega = torch.ones((), dtype=b.dtype)
+            v = p = torch.zeros_like(b)
+            rho_next = torch.dot(r_hat, r)
         beta = (rho_next / rho) * (alpha / omega)
         rho = rho_next
         p = r + beta * (p - omega * v)

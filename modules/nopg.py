@@ -112,6 +112,7 @@ class _SparsePattern:
     """
 
     columns: torch.Tensor  # [n, w] column of each entry of P
+    columns_flat: torch.Tensor  # [n w] int32
     crow: torch.Tensor  # [n + 1]
     order: torch.Tensor  # [n w] entries of P in the row-major order of P^T
     crow_t: torch.Tensor  # [n + 1]
@@ -125,8 +126,10 @@ class _SparsePattern:
         counts = torch.bincount(flat, minlength=n)  # [n] entries per column of P
         crow_t = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
         rows = torch.arange(n).repeat_interleave(width)  # [n w]
-        return cls(columns=columns, crow=torch.arange(0, n * width + 1, width), order=order,
-                   crow_t=crow_t, columns_t=rows[order])
+        # int32 indices: torch's CSR product converts int64 ones on every call
+        return cls(columns=columns, columns_flat=flat.to(torch.int32),
+                   crow=torch.arange(0, n * width + 1, width, dtype=torch.int32), order=order,
+                   crow_t=crow_t.to(torch.int32), columns_t=rows[order].to(torch.int32))
 
     def matrices(self, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """P and P^T as sparse CSR tensors, from the ``[n, w]`` values of P's rows."""
@@ -134,7 +137,7 @@ class _SparsePattern:
         flat = values.flatten()
         with warnings.catch_warnings():  # torch calls its CSR support "beta", once per process
             warnings.simplefilter("ignore", UserWarning)
-            p = torch.sparse_csr_tensor(self.crow, self.columns.flatten(), flat, (n, n),
+            p = torch.sparse_csr_tensor(self.crow, self.columns_flat, flat, (n, n),
                                         check_invariants=False)
             p_t = torch.sparse_csr_tensor(self.crow_t, self.columns_t, flat[self.order], (n, n),
                                           check_invariants=False)

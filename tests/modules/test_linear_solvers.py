@@ -38,3 +38,14 @@ def test_unconverged_solve_raises_with_the_residual():
     lam, b = substochastic_system(50, 0.999, seed=3)
     with pytest.raises(SolverError, match=r"did not reach tol=1e-14 in 2 iterations"):
         bicgstab(lambda x: lam @ x, b, tol=1e-14, max_iter=2)
+
+
+def test_breakdown_of_a_sparse_right_hand_side_restarts_instead_of_failing():
+    """A cyclic shift moves the support of b = e_0 away: r_hat . r = 0 after one step."""
+    n, gamma = 6, 0.9
+    shift = torch.roll(torch.eye(n, dtype=torch.float64), 1, dims=0)  # e_i -> e_{i+1}
+    lam = torch.eye(n, dtype=torch.float64) - gamma * shift
+    b = torch.zeros(n, dtype=torch.float64)
+    b[0] = 1.0
+    result = bicgstab(lambda x: lam @ x, b, tol=1e-12)
+    torch.testing.assert_close(result.x, torch.linalg.solve(lam, b), rtol=1e-10, atol=1e-12)
