@@ -300,7 +300,8 @@ def test_missing_ray_gives_an_install_hint(tmp_path, monkeypatch):
 
 
 def test_run_sweep_on_a_local_ray_cluster(tmp_path, recipe_importable):
-    ray = pytest.importorskip("ray", reason="ray is in the dev and ray extras")
+    import ray  # in the dev extra: this test must run, never skip
+
     summary = run_sweep(RECIPE, [0, 1], out_dir=tmp_path, ray_address="local", show_progress=False)
     assert not ray.is_initialized(), "run_sweep should shut down the cluster it started"
     for seed in (0, 1):
