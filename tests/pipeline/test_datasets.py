@@ -26,8 +26,9 @@ from pipeline.datasets import (
 )
 from pipeline.envs import make_env
 
-HUMAN_DEMOS = Path("/work/shared/datasets/mountaincar_human_demos.npz")
 REPO_ROOT = Path(__file__).resolve().parents[2]
+# ../shared beside the checkout (CI lays a copy of shared/ beside its clone); issue 4 ships it
+HUMAN_DEMOS = REPO_ROOT.parent / "shared" / "datasets" / "mountaincar_human_demos.npz"
 
 # Gymnasium's Pendulum-v1 constants (gymnasium/envs/classic_control/pendulum.py)
 G, M, L, DT, MAX_SPEED = 10.0, 1.0, 1.0, 0.05, 8.0
