@@ -265,15 +265,18 @@ class NOPGLoss(LossModule):
 
     def _prepare(self, tensordict: TensorDictBase) -> _Problem:
         keys = self.tensor_keys
-        observation = _read(tensordict, keys.observation, 2)
-        action = _read(tensordict, keys.action, 2)
-        next_observation = _read(tensordict, keys.next_observation, 2)
-        reward = _read(tensordict, keys.reward, 2).squeeze(-1)
-        terminated = _read(tensordict, keys.terminated, 2).squeeze(-1).bool()
-        fingerprint = tuple((t.data_ptr(), tuple(t.shape), t._version) for t in
-                            (observation, action, next_observation, reward, terminated))
+        entries = {key: _read(tensordict, key, 2) for key in
+                   (keys.observation, keys.action, keys.next_observation, keys.reward,
+                    keys.terminated)}
+        # the raw entries identify the dataset: the same tensors, unmodified, reuse the cache
+        fingerprint = tuple((t.data_ptr(), tuple(t.shape), t._version) for t in entries.values())
         if self._problem is not None and self._problem.fingerprint == fingerprint:
             return self._problem
+        for key, value in entries.items():
+            _check_finite(key, value)
+        observation, action, next_observation, reward, terminated = entries.values()
+        reward = reward.squeeze(-1)
+        terminated = terminated.squeeze(-1).bool()
         n = observation.shape[0]
         if next_observation.shape != observation.shape:
             raise ValueError(f"{keys.next_observation} has shape {tuple(next_observation.shape)}"
@@ -363,7 +366,9 @@ class NOPGLoss(LossModule):
     def _transition_rows(self, problem: _Problem, next_weights: torch.Tensor) -> torch.Tensor:
         """Rows of P: ``gamma_i`` times the mean of eps over the M samples of phi_i."""
         n, m_samples = problem.rewards.shape[0], self.next_state_samples
-        if problem.neighbours is None:
+        if m_samples == 1:
+            rows = next_weights  # [n, n] or [n, k]: the kernel mean is the only sample
+        elif problem.neighbours is None:
             rows = next_weights.reshape(n, m_samples, n).mean(1)  # [n, n]
         else:
             rows = next_weights.reshape(n, m_samples * next_weights.shape[-1]) / m_samples
@@ -450,10 +455,13 @@ def _read(tensordict: TensorDictBase, key: NestedKey, ndim: int) -> torch.Tensor
     value = tensordict.get(key)
     if value.ndim != ndim:
         raise ValueError(f"{key!r} must have shape [n, d] ({ndim} dims), got {tuple(value.shape)}")
+    return value
+
+
+def _check_finite(key: NestedKey, value: torch.Tensor) -> None:
     if value.dtype.is_floating_point and not bool(value.isfinite().all()):
         bad = int((~value.isfinite()).sum())
         raise ValueError(f"{key!r} contains {bad} NaN or inf values")
-    return value
 
 
 def _relative_residual(lhs: torch.Tensor, rhs: torch.Tensor) -> float:
