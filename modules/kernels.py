@@ -76,7 +76,7 @@ def silverman_bandwidth(x: torch.Tensor) -> torch.Tensor:
     return std * (4.0 / ((d + 2) * n)) ** (1.0 / (d + 4))
 
 
-def cross_validated_bandwidth(x: torch.Tensor, *, max_samples: int = 2000,
+def cross_validated_bandwidth(x: torch.Tensor, *, max_samples: int = 1000,
                               generator: torch.Generator | None = None) -> torch.Tensor:
     """Per-dimension bandwidths by leave-one-out likelihood cross-validation, ``[n, d] -> [d]``.
 
@@ -100,19 +100,22 @@ def cross_validated_bandwidth(x: torch.Tensor, *, max_samples: int = 2000,
         if distinct.numel() < MIN_DISTINCT_VALUES:
             chosen.append(silverman)
             continue
-        scores = torch.stack([_loo_log_likelihood(distinct, silverman * f) for f in factors])
+        sq_differences = (distinct[:, None] - distinct[None, :]).pow(2)  # [u, u]
+        scores = torch.stack([_loo_log_likelihood(sq_differences, silverman * f)
+                              for f in factors])
         best = int(scores.argmax())
         chosen.append(silverman if best in (0, CV_GRID_SIZE - 1) else silverman * factors[best])
     return torch.stack(chosen)
 
 
-def _loo_log_likelihood(column: torch.Tensor, bandwidth: torch.Tensor) -> torch.Tensor:
-    """Leave-one-out log-likelihood of a 1-D Gaussian KDE: ``column [n]`` -> ``[]``."""
-    n = column.shape[0]
-    log_k = -0.5 * ((column[:, None] - column[None, :]) / bandwidth).pow(2)  # [n, n]
-    log_k = log_k - torch.log(bandwidth) - 0.5 * math.log(2 * math.pi)
+def _loo_log_likelihood(sq_differences: torch.Tensor, bandwidth: torch.Tensor) -> torch.Tensor:
+    """Leave-one-out log-likelihood of a 1-D Gaussian KDE of ``u`` values, from their squared
+    differences ``[u, u]`` -> ``[]``."""
+    u = sq_differences.shape[0]
+    log_k = sq_differences * (-0.5 / bandwidth.pow(2))  # [u, u]
     log_k.fill_diagonal_(-math.inf)
-    return (torch.logsumexp(log_k, dim=1) - math.log(n - 1)).sum()
+    log_normalizer = torch.log(bandwidth) + 0.5 * math.log(2 * math.pi) + math.log(u - 1)
+    return (torch.logsumexp(log_k, dim=1) - log_normalizer).sum()
 
 
 def _log_normalizer(bandwidth: torch.Tensor) -> torch.Tensor:

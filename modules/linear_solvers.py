@@ -8,6 +8,7 @@ the matrix.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -36,25 +37,27 @@ def bicgstab(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
     is below ``tol``. A breakdown (the shadow residual orthogonal to the residual) restarts the
     iteration with the current residual as the shadow, at most ``max_restarts`` times. Raises
     :class:`SolverError` after ``max_iter`` iterations or too many breakdowns, with the
-    residual reached, rather than return an unconverged answer.
+    residual reached, rather than return an unconverged answer. The vectors are updated in
+    place and the scalars are Python floats: for the small systems of the sparse backend the
+    cost of an iteration is mostly the number of tensor operations.
     """
-    b_norm = torch.linalg.vector_norm(b)
+    b_norm = float(torch.linalg.vector_norm(b))
     if b_norm == 0:
         return SolveResult(torch.zeros_like(b), 0.0, 0)
     x = torch.zeros_like(b) if x0 is None else x0.clone()
     r = b - matvec(x)
     r_hat = r.clone()
-    rho = alpha = omega = torch.ones((), dtype=b.dtype)
-    v = p = torch.zeros_like(b)
+    rho = alpha = omega = 1.0
+    v, p = torch.zeros_like(b), torch.zeros_like(b)
     restarts = 0
     for iteration in range(max_iter + 1):
-        residual = float(torch.linalg.vector_norm(r) / b_norm)
+        residual = float(torch.linalg.vector_norm(r)) / b_norm
         if residual <= tol:
             return SolveResult(x, residual, iteration)
         if iteration == max_iter:
             break
-        rho_next = torch.dot(r_hat, r)
-        if rho_next == 0 or omega == 0 or not torch.isfinite(rho_next):
+        rho_next = float(torch.dot(r_hat, r))
+        if rho_next == 0 or omega == 0 or not math.isfinite(rho_next):
             # Breakdown: the shadow residual became orthogonal to the residual (a sparse
             # right-hand side whose support the matrix moves away). Restart from here with
             # the current residual as the shadow, for which r_hat . r = ||r||^2 > 0.
@@ -63,20 +66,25 @@ def bicgstab(matvec: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor, *,
                 raise SolverError(f"BiCGSTAB broke down {restarts} times, last at iteration "
                                   f"{iteration} (relative residual {residual:.3e})")
             r_hat = r.clone()
-            rho = alpha = omega = torch.ones((), dtype=b.dtype)
-            v = p = torch.zeros_like(b)
-            rho_next = torch.dot(r_hat, r)
+            rho = alpha = omega = 1.0
+            v.zero_()
+            p.zero_()
+            rho_next = (residual * b_norm) ** 2  # r_hat . r
         beta = (rho_next / rho) * (alpha / omega)
         rho = rho_next
-        p = r + beta * (p - omega * v)
+        p.sub_(v, alpha=omega).mul_(beta).add_(r)  # p = r + beta (p - omega v)
         v = matvec(p)
-        alpha = rho / torch.dot(r_hat, v)
-        s = r - alpha * v
+        r_hat_v = float(torch.dot(r_hat, v))
+        if r_hat_v == 0 or not math.isfinite(r_hat_v):
+            omega = 0.0  # a breakdown: the next iteration restarts
+            continue
+        alpha = rho / r_hat_v
+        s = r.sub_(v, alpha=alpha)  # s = r - alpha v, in r's storage
         t = matvec(s)
-        t_norm_sq = torch.dot(t, t)
-        omega = torch.dot(t, s) / t_norm_sq if t_norm_sq > 0 else torch.zeros((), dtype=b.dtype)
-        x = x + alpha * p + omega * s
-        r = s - omega * t
+        t_norm_sq = float(torch.dot(t, t))
+        omega = float(torch.dot(t, s)) / t_norm_sq if t_norm_sq > 0 else 0.0
+        x.add_(p, alpha=alpha).add_(s, alpha=omega)
+        r = s.sub_(t, alpha=omega)  # r = s - omega t
     raise SolverError(f"BiCGSTAB did not reach tol={tol:g} in {max_iter} iterations "
                       f"(relative residual {residual:.3e}); raise max_iter or check that the "
                       "system is well conditioned (gamma close to 1 slows convergence)")

@@ -37,7 +37,8 @@ Backends:
 Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 ``("next", "observation")``, ``("next", "reward")`` ``[n, 1]``, ``("next", "terminated")``
 ``[n, 1]``. Output: ``loss_objective`` ``[]``, and detached diagnostics ``return_estimate``
-``[]``, ``q`` ``[n]``, ``mu`` ``[n]``, ``solver_residual`` ``[]``.
+``[]``, ``q`` ``[n]``, ``mu`` ``[n]``, ``solver_residual`` ``[]`` and ``solver_iterations`` ``[2]``
+(BiCGSTAB's, for q and mu; 0 for the dense backend's direct solve).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import torch
+from scipy.spatial import cKDTree
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
@@ -55,8 +57,6 @@ from torchrl.objectives import LossModule
 
 from modules.kernels import cross_validated_bandwidth, scaled_sq_distances
 from modules.linear_solvers import bicgstab
-
-NEIGHBOUR_CHUNK_ELEMENTS = 2**24  # query-by-sample distances held at once by the sparse search
 
 
 @dataclass(frozen=True)
@@ -98,50 +98,10 @@ class _Problem:
     discounts: torch.Tensor  # [n] gamma_i, 0 where terminated
     queries: torch.Tensor  # [m, ds] next-state samples (n * M, row-major) then initial states
     neighbours: torch.Tensor | None  # [m, k] sample indices (sparse) or None (dense: all)
+    support_actions: torch.Tensor  # [m, k, da] the neighbours' actions (sparse) or [n, da]
     log_psi: torch.Tensor  # [m, k] or [m, n] unnormalised log state kernel
-    pattern: _SparsePattern | None  # where P's entries sit (sparse backend)
-
-
-@dataclass
-class _SparsePattern:
-    """The policy-independent sparsity pattern of P and of its transpose, as CSR indices.
-
-    P has ``w = M k`` entries per row (row-major: ``values.flatten()``); P^T holds the same
-    values reordered by ``order`` (a stable sort by column), so both products with P and with
-    P^T are CSR matrix-vector products rebuilt from the values alone at each update.
-    """
-
-    columns: torch.Tensor  # [n, w] column of each entry of P
-    columns_flat: torch.Tensor  # [n w] int32
-    crow: torch.Tensor  # [n + 1]
-    order: torch.Tensor  # [n w] entries of P in the row-major order of P^T
-    crow_t: torch.Tensor  # [n + 1]
-    columns_t: torch.Tensor  # [n w]
-
-    @classmethod
-    def from_columns(cls, columns: torch.Tensor) -> _SparsePattern:
-        n, width = columns.shape
-        flat = columns.flatten()  # [n w]
-        order = torch.argsort(flat, stable=True)
-        counts = torch.bincount(flat, minlength=n)  # [n] entries per column of P
-        crow_t = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
-        rows = torch.arange(n).repeat_interleave(width)  # [n w]
-        # int32 indices: torch's CSR product converts int64 ones on every call
-        return cls(columns=columns, columns_flat=flat.to(torch.int32),
-                   crow=torch.arange(0, n * width + 1, width, dtype=torch.int32), order=order,
-                   crow_t=crow_t.to(torch.int32), columns_t=rows[order].to(torch.int32))
-
-    def matrices(self, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """P and P^T as sparse CSR tensors, from the ``[n, w]`` values of P's rows."""
-        n = values.shape[0]
-        flat = values.flatten()
-        with warnings.catch_warnings():  # torch calls its CSR support "beta", once per process
-            warnings.simplefilter("ignore", UserWarning)
-            p = torch.sparse_csr_tensor(self.crow, self.columns_flat, flat, (n, n),
-                                        check_invariants=False)
-            p_t = torch.sparse_csr_tensor(self.crow_t, self.columns_t, flat[self.order], (n, n),
-                                          check_invariants=False)
-        return p, p_t
+    p_columns: torch.Tensor | None  # [n, w = M k] the columns of P's entries (sparse backend)
+    p_pattern: _CSRPattern | None = None  # their CSR structure, built when first needed
 
 
 class NOPGLoss(LossModule):
@@ -236,7 +196,8 @@ class NOPGLoss(LossModule):
         p_rows = self._transition_rows(problem, weights[:m_next])  # [n, M k] or [n, n]
         eps0 = self._initial_weights(problem, weights[m_next:])  # [n]
         with torch.no_grad():
-            q, mu, residual = self._solve(problem, p_rows.detach(), eps0.detach())
+            q, mu, residual, iterations = self._solve(problem, p_rows.detach(),
+                                                      eps0.detach())
         p_times_q = self._p_matvec(problem, p_rows, q)  # [n], differentiable in p_rows
         surrogate = eps0 @ q + mu @ p_times_q
         return_estimate = (eps0 @ q).detach()
@@ -246,6 +207,7 @@ class NOPGLoss(LossModule):
             "return_estimate": return_estimate,
             "q": q, "mu": mu,
             "solver_residual": torch.as_tensor(residual, dtype=torch.float64),
+            "solver_iterations": torch.as_tensor(iterations),
         }, batch_size=[])
 
     def value(self, states: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -295,19 +257,20 @@ class NOPGLoss(LossModule):
         queries = torch.cat([next_queries, self.initial_states])  # [m, ds]
         states = observation.to(torch.float64)
         if self.backend == "dense":
-            neighbours, pattern = None, None
+            neighbours, p_columns = None, None
             log_psi = -0.5 * scaled_sq_distances(queries, states, bandwidths.state)  # [m, n]
         else:
             neighbours, log_psi = _nearest(queries, states, bandwidths.state,
                                            min(self.num_neighbours, n))
-            next_neighbours = neighbours[: n * self.next_state_samples]
-            pattern = _SparsePattern.from_columns(next_neighbours.reshape(n, -1))
+            p_columns = neighbours[: n * self.next_state_samples].reshape(n, -1)
+        actions = action.to(torch.float64)
         self._problem = _Problem(
-            fingerprint=fingerprint, bandwidths=bandwidths, states=states,
-            actions=action.to(torch.float64),
+            fingerprint=fingerprint, bandwidths=bandwidths, states=states, actions=actions,
             rewards=reward.to(torch.float64),
             discounts=(~terminated).to(torch.float64) * self.gamma,
-            queries=queries, neighbours=neighbours, log_psi=log_psi, pattern=pattern)
+            queries=queries, neighbours=neighbours,
+            support_actions=actions if neighbours is None else actions[neighbours],
+            log_psi=log_psi, p_columns=p_columns)
         self._warm_start = None
         return self._problem
 
@@ -324,8 +287,8 @@ class NOPGLoss(LossModule):
 
     def _responsibilities(self, problem: _Problem) -> torch.Tensor:
         """eps_j(x) at every query ``x`` over its neighbours ``j``: ``[m, k]`` or ``[m, n]``."""
-        return self._weights(problem.queries, problem.log_psi, problem.neighbours,
-                             problem.actions, problem.bandwidths)
+        return self._weights(problem.queries, problem.log_psi, problem.support_actions,
+                             problem.bandwidths)
 
     def _weights_at(self, states: torch.Tensor) -> torch.Tensor:
         """Dense eps(s) ``[m, n]`` at arbitrary states, for plots of V and mu."""
@@ -335,13 +298,12 @@ class NOPGLoss(LossModule):
         states = states.to(torch.float64)
         log_psi = -0.5 * scaled_sq_distances(states, problem.states, problem.bandwidths.state)
         with torch.no_grad():
-            return self._weights(states, log_psi, None, problem.actions, problem.bandwidths)
+            return self._weights(states, log_psi, problem.actions, problem.bandwidths)
 
     def _weights(self, queries: torch.Tensor, log_psi: torch.Tensor,
-                 neighbours: torch.Tensor | None, actions: torch.Tensor,
-                 bandwidths: Bandwidths) -> torch.Tensor:
-        support_actions = actions if neighbours is None else actions[neighbours]
-        # support_actions: [n, da] (dense) or [m, k, da] (sparse)
+                 support_actions: torch.Tensor, bandwidths: Bandwidths) -> torch.Tensor:
+        """Responsibilities at ``queries [m, ds]`` over their support: ``support_actions``
+        ``[n, da]`` (every sample) or ``[m, k, da]`` (each query's neighbours)."""
         h_a = bandwidths.action
         td = TensorDict({self.tensor_keys.observation: queries.to(self._actor_dtype())},
                         batch_size=[queries.shape[0]])
@@ -388,11 +350,12 @@ class NOPGLoss(LossModule):
         """``P x``, differentiable in ``p_rows``."""
         if problem.neighbours is None:
             return p_rows @ x
-        return (p_rows * x[problem.pattern.columns]).sum(-1)
+        return (p_rows * x[problem.p_columns]).sum(-1)
 
-    def _solve(self, problem: _Problem, p_rows: torch.Tensor,
-               eps0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
-        """``q = Lambda^{-1} r`` and ``mu = Lambda^{-T} eps_0``, and the larger residual."""
+    def _solve(self, problem: _Problem, p_rows: torch.Tensor, eps0: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
+        """``q = Lambda^{-1} r`` and ``mu = Lambda^{-T} eps_0``, the larger residual and the
+        iterations of both solves."""
         r = problem.rewards
         if problem.neighbours is None:
             lam = torch.eye(r.shape[0], dtype=torch.float64) - p_rows
@@ -400,16 +363,119 @@ class NOPGLoss(LossModule):
             q = torch.linalg.lu_solve(lu, pivots, r[:, None]).squeeze(-1)
             mu = torch.linalg.lu_solve(lu, pivots, eps0[:, None], adjoint=True).squeeze(-1)
             residual = max(_relative_residual(lam @ q, r), _relative_residual(lam.T @ mu, eps0))
-            return q, mu, residual
-        q0, mu0 = self._warm_start or (None, None)
-        p, p_t = problem.pattern.matrices(p_rows)
-        q_result = bicgstab(lambda x: x - p @ x, r, x0=q0, tol=self.solver_tol,
-                            max_iter=self.solver_max_iter)
-        mu_result = bicgstab(lambda x: x - p_t @ x, eps0, x0=mu0, tol=self.solver_tol,
-                             max_iter=self.solver_max_iter)
-        self._warm_start = (q_result.x, mu_result.x)
-        return (q_result.x, mu_result.x,
-                max(q_result.relative_residual, mu_result.relative_residual))
+            return q, mu, residual, (0, 0)
+        return self._solve_sparse(problem, p_rows, eps0)
+
+    def _solve_sparse(self, problem: _Problem, p_rows: torch.Tensor,
+                      eps0: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
+        """Both systems by BiCGSTAB, reduced to the samples that carry weight.
+
+        Entries of P below ``tol (1 - gamma) / (10 w)`` are left out: their sum over a row is
+        below ``tol (1 - gamma) / 10``, so q moves by less than a tenth of the tolerance (in
+        the max norm, mu in the 1-norm), as ``||Lambda^-1|| <= 1 / (1 - gamma)``. The action
+        kernel leaves few samples with any weight (the set A: columns of P with an entry, and
+        the support of eps_0). Then exactly ``q_A = r_A + P_AA q_A``, ``q = r + P q_A`` and
+        ``mu_A = eps0_A + P_AA^T mu_A``, ``mu = 0`` outside A, so BiCGSTAB runs on ``|A|``
+        unknowns instead of n.
+        """
+        n, width = p_rows.shape
+        drop_below = self.solver_tol * (1 - self.gamma) / (10 * width)
+        flat = p_rows.flatten()  # [n w]
+        keep = flat >= drop_below  # [n w]
+        if bool(keep.all()):  # nothing to drop (wide action kernels): the cached structure
+            if problem.p_pattern is None:
+                problem.p_pattern = _CSRPattern.from_entries(
+                    torch.arange(n).repeat_interleave(width), problem.p_columns.flatten(), n)
+            q, mu, residual, iterations = self._bicgstab_pair(
+                problem.p_pattern.matrices(flat), problem.rewards, eps0, self._warm_start)
+            self._warm_start = (q, mu)
+            return q, mu, residual, iterations
+        kept = keep.nonzero().squeeze(1)  # [e] row-major positions
+        rows, columns, entries = kept // width, problem.p_columns.flatten()[kept], flat[kept]
+        active = torch.zeros(n, dtype=torch.bool)
+        active[columns] = True
+        active |= eps0 > 0
+        index = active.nonzero().squeeze(1)  # [a] the samples in A
+        position = torch.full((n,), -1, dtype=torch.long)
+        position[index] = torch.arange(index.shape[0])
+        in_a = active[rows]  # [e] entries in the rows of A (their columns all are)
+        pattern = _CSRPattern.from_entries(position[rows[in_a]], position[columns[in_a]],
+                                           index.shape[0])
+        warm_start = None if self._warm_start is None else tuple(x[index]
+                                                                 for x in self._warm_start)
+        q_a, mu_a, residual, iterations = self._bicgstab_pair(
+            pattern.matrices(entries[in_a]), problem.rewards[index], eps0[index],
+            warm_start)
+        q_a = torch.zeros(n, dtype=torch.float64).index_copy_(0, index, q_a)
+        q = problem.rewards.index_add(0, rows, entries * q_a[columns])  # r + P q_A
+        mu = torch.zeros(n, dtype=torch.float64).index_copy_(0, index, mu_a)
+        self._warm_start = (q, mu)
+        return q, mu, residual, iterations
+
+    def _bicgstab_pair(self, matrices: tuple[torch.Tensor, torch.Tensor], r: torch.Tensor,
+                       eps0: torch.Tensor, warm_start: tuple[torch.Tensor, ...] | None
+                       ) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
+        """``(I - P) q = r`` and ``(I - P^T) mu = eps_0`` from ``matrices = (P, P^T)``."""
+        results = []
+        for k, (matrix, b) in enumerate(zip(matrices, (r, eps0), strict=True)):
+            def matvec(x, matrix=matrix):
+                return torch.addmv(x, matrix, x, alpha=-1)  # x - P x
+
+            x0 = None if warm_start is None else _scaled_warm_start(matvec, b, warm_start[k])
+            results.append(bicgstab(matvec, b, x0=x0, tol=self.solver_tol,
+                                    max_iter=self.solver_max_iter))
+        return (results[0].x, results[1].x, max(result.relative_residual for result in results),
+                tuple(result.iterations for result in results))
+
+
+@dataclass(frozen=True)
+class _CSRPattern:
+    """Where the entries of a square matrix M and of M^T sit, as CSR indices.
+
+    Built from the entries' rows (ascending) and columns; ``order`` lists M's entries in the
+    row-major order of M^T, so both CSR matrices are rebuilt from M's values alone. Indices are
+    int32: torch's CSR product converts int64 ones on every call.
+    """
+
+    size: int
+    crow: torch.Tensor  # [size + 1] int32
+    columns: torch.Tensor  # [e] int32
+    crow_t: torch.Tensor  # [size + 1] int32
+    columns_t: torch.Tensor  # [e] int32: the row of each entry, in the order of M^T
+    order: torch.Tensor  # [e]
+
+    @classmethod
+    def from_entries(cls, rows: torch.Tensor, columns: torch.Tensor, size: int) -> _CSRPattern:
+        order = torch.argsort(columns, stable=True)  # [e]
+        return cls(size=size, crow=_crow(rows, size), columns=columns.to(torch.int32),
+                   crow_t=_crow(columns, size), columns_t=rows[order].to(torch.int32),
+                   order=order)
+
+    def matrices(self, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """M and M^T (CSR) for M with entries ``values [e]`` (in the given order)."""
+        shape = (self.size, self.size)
+        with warnings.catch_warnings():  # torch calls its CSR support "beta", once per process
+            warnings.simplefilter("ignore", UserWarning)
+            return (torch.sparse_csr_tensor(self.crow, self.columns, values, shape,
+                                            check_invariants=False),
+                    torch.sparse_csr_tensor(self.crow_t, self.columns_t, values[self.order],
+                                            shape, check_invariants=False))
+
+
+def _crow(rows: torch.Tensor, size: int) -> torch.Tensor:
+    """CSR row pointers ``[size + 1]`` (int32) from the row of each entry."""
+    counts = torch.bincount(rows, minlength=size)  # [size]
+    return torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)]).to(torch.int32)
+
+
+def _scaled_warm_start(matvec, b: torch.Tensor, x_previous: torch.Tensor) -> torch.Tensor | None:
+    """The multiple ``c x_previous`` of the last update's solution closest to solving
+    ``A x = b`` in the least-squares sense: its residual is never above that of zero, which a
+    policy that moved a lot would otherwise give the unscaled warm start."""
+    a_x = matvec(x_previous)
+    a_x_sq = torch.dot(a_x, a_x)
+    return x_previous * (torch.dot(a_x, b) / a_x_sq) if a_x_sq > 0 else None
 
 
 def _log_action_kernel(policy_action: torch.Tensor, support_actions: torch.Tensor,
@@ -437,15 +503,21 @@ def _gaussian_parameters(dist: torch.distributions.Distribution) -> tuple[torch.
 
 def _nearest(queries: torch.Tensor, states: torch.Tensor, bandwidth: torch.Tensor,
              k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` samples nearest each query under the state kernel: indices and log psi."""
-    chunk = max(1, NEIGHBOUR_CHUNK_ELEMENTS // states.shape[0])
-    indices, log_psi = [], []
-    for start in range(0, queries.shape[0], chunk):
-        sq = scaled_sq_distances(queries[start : start + chunk], states, bandwidth)  # [c, n]
-        values, index = torch.topk(sq, k, dim=-1, largest=False)
-        indices.append(index)
-        log_psi.append(-0.5 * values)
-    return torch.cat(indices), torch.cat(log_psi)
+    """The ``k`` samples nearest each query under the state kernel: indices ``[m, k]``
+    (ascending) and log psi ``[m, k]``.
+
+    An exact k-d tree search in bandwidth units (``O(m log n)`` for low-dimensional states,
+    where brute force would compute all ``m n`` distances).
+    """
+    scaled_states = (states / bandwidth).numpy()  # [n, ds]
+    scaled_queries = (queries / bandwidth).numpy()  # [m, ds]
+    distances, indices = cKDTree(scaled_states).query(scaled_queries, k=k,
+                                                      workers=torch.get_num_threads())
+    distances = torch.from_numpy(distances).reshape(queries.shape[0], k)  # [m, k]
+    indices = torch.from_numpy(indices).reshape(queries.shape[0], k).to(torch.long)
+    # ascending sample indices in each row: the CSR products then read x in memory order
+    indices, by_index = torch.sort(indices, dim=1)
+    return indices, -0.5 * distances.gather(1, by_index).pow(2)
 
 
 def _read(tensordict: TensorDictBase, key: NestedKey, ndim: int) -> torch.Tensor:

@@ -264,59 +264,46 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
         seed=spec["seed"], **{name: spec[name] for name in ("solver_tol", "solver_max_iter")
                               if spec[name] is not None})
 
-    # Count BiCGSTAB iterations: NOPGLoss calls the module-level name at each solve.
-    iterations: list[int] = []
-    real_bicgstab = nopg.bicgstab
+    cpu_start, start = time.process_time(), time.perf_counter()
+    loss._prepare(data)  # the policy-independent part, cached for later calls on `data`
+    prepare_s = time.perf_counter() - start
+    prepare_cpu_s = time.process_time() - cpu_start
+    rss_prepare = peak_rss_mib()
 
-    def counting_bicgstab(*args, **kwargs):
-        result = real_bicgstab(*args, **kwargs)
-        iterations.append(result.iterations)
-        return result
+    def update() -> tuple[float, float, float, TensorDictModule]:
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = loss(data)
+        t1 = time.perf_counter()
+        optimizer.zero_grad()
+        out["loss_objective"].backward()
+        optimizer.step()
+        t2, c2 = time.perf_counter(), time.process_time()
+        return t1 - t0, t2 - t1, c2 - c0, out
 
-    nopg.bicgstab = counting_bicgstab
-    try:
-        cpu_start, start = time.process_time(), time.perf_counter()
-        loss._prepare(data)  # the policy-independent part, cached for later calls on `data`
-        prepare_s = time.perf_counter() - start
-        prepare_cpu_s = time.process_time() - cpu_start
-        rss_prepare = peak_rss_mib()
-
-        def update() -> tuple[float, float, float, TensorDictModule]:
-            iterations.clear()
-            c0, t0 = time.process_time(), time.perf_counter()
-            out = loss(data)
-            t1 = time.perf_counter()
-            optimizer.zero_grad()
-            out["loss_objective"].backward()
-            optimizer.step()
-            t2, c2 = time.perf_counter(), time.process_time()
-            return t1 - t0, t2 - t1, c2 - c0, out
-
-        for _ in range(spec["warmup"]):
-            update()
-        before = torch.cat([p.detach().flatten().clone() for p in actor.parameters()])
-        forward_s, backward_s, cpu_s, iters_q, iters_mu, residuals, returns = ([] for _ in
-                                                                                range(7))
-        while len(forward_s) < spec["repeats"]:
-            fwd, bwd, cpu, out = update()
-            forward_s.append(fwd)
-            backward_s.append(bwd)
-            cpu_s.append(cpu)
-            residuals.append(float(out["solver_residual"]))
-            returns.append(float(out["return_estimate"]))
-            if len(iterations) == 2:
-                iters_q.append(iterations[0])
-                iters_mu.append(iterations[1])
-            if (len(forward_s) >= spec["min_repeats"]
-                    and sum(forward_s) + sum(backward_s) >= spec["time_budget_s"]):
-                break
-        after = torch.cat([p.detach().flatten() for p in actor.parameters()])
-        rss_peak = peak_rss_mib()
-        if spec["profile_dir"] is not None:
-            _profile_one_update(update, Path(spec["profile_dir"]),
-                                f"{spec['backend']}_n{spec['n']}")
-    finally:
-        nopg.bicgstab = real_bicgstab
+    for _ in range(spec["warmup"]):
+        update()
+    before = torch.cat([p.detach().flatten().clone() for p in actor.parameters()])
+    forward_s, backward_s, cpu_s, iters_q, iters_mu, residuals, returns = ([] for _ in
+                                                                            range(7))
+    while len(forward_s) < spec["repeats"]:
+        fwd, bwd, cpu, out = update()
+        forward_s.append(fwd)
+        backward_s.append(bwd)
+        cpu_s.append(cpu)
+        residuals.append(float(out["solver_residual"]))
+        returns.append(float(out["return_estimate"]))
+        if spec["backend"] == "sparse":
+            iteration_q, iteration_mu = out["solver_iterations"].tolist()
+            iters_q.append(iteration_q)
+            iters_mu.append(iteration_mu)
+        if (len(forward_s) >= spec["min_repeats"]
+                and sum(forward_s) + sum(backward_s) >= spec["time_budget_s"]):
+            break
+    after = torch.cat([p.detach().flatten() for p in actor.parameters()])
+    rss_peak = peak_rss_mib()
+    if spec["profile_dir"] is not None:
+        _profile_one_update(update, Path(spec["profile_dir"]),
+                            f"{spec['backend']}_n{spec['n']}")
 
     update_s = [f + b for f, b in zip(forward_s, backward_s, strict=True)]
     q25, _, q75 = statistics.quantiles(update_s, n=4, method="inclusive")
