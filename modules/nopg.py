@@ -30,9 +30,12 @@ Backends:
 - ``"dense"``: every sample is a neighbour of every query; ``Lambda`` is factorised once per
   update and both systems are solved directly. Exact; ``O(n^2)`` memory, ``O(n^3)`` time.
 - ``"sparse"``: each query keeps its ``num_neighbours`` nearest samples under the state
-  kernel (policy-independent, found once per dataset); only the action kernel is evaluated
-  per update, products with ``Lambda`` are gathers and scatters, and both systems are solved
-  by BiCGSTAB warm-started from the previous update. ``O(n k)`` memory.
+  kernel (policy-independent, found once per dataset by a k-d tree); only the action kernel
+  is evaluated per update. Entries of P too small to move the solution by a tenth of the
+  solver tolerance are dropped, both systems are reduced exactly to the samples that still
+  carry weight (the action kernel leaves few), and solved by BiCGSTAB with CSR products,
+  warm-started from the previous update's solution (scaled to be no worse than zero).
+  ``O(n k)`` memory.
 
 Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 ``("next", "observation")``, ``("next", "reward")`` ``[n, 1]``, ``("next", "terminated")``
@@ -373,17 +376,24 @@ class NOPGLoss(LossModule):
 
         Entries of P below ``tol (1 - gamma) / (10 w)`` are left out: their sum over a row is
         below ``tol (1 - gamma) / 10``, so q moves by less than a tenth of the tolerance (in
-        the max norm, mu in the 1-norm), as ``||Lambda^-1|| <= 1 / (1 - gamma)``. The action
-        kernel leaves few samples with any weight (the set A: columns of P with an entry, and
-        the support of eps_0). Then exactly ``q_A = r_A + P_AA q_A``, ``q = r + P q_A`` and
+        the max norm, mu in the 1-norm), as ``||Lambda^-1|| <= 1 / (1 - gamma)``; so are the
+        entries of eps_0 below ``tol (1 - gamma) / (10 |supp eps_0|)`` (mu moves by less than
+        ``tol / 10`` in the 1-norm, ``||eps_0||_1 = 1``). The action kernel leaves few samples
+        with any weight (the set A: columns of P with an entry, and the support of eps_0);
+        most weights underflow towards 0, and subnormal numbers make every product with them
+        slow. Then exactly ``q_A = r_A + P_AA q_A``, ``q = r + P q_A`` and
         ``mu_A = eps0_A + P_AA^T mu_A``, ``mu = 0`` outside A, so BiCGSTAB runs on ``|A|``
         unknowns instead of n.
         """
         n, width = p_rows.shape
-        drop_below = self.solver_tol * (1 - self.gamma) / (10 * width)
+        margin = self.solver_tol * (1 - self.gamma) / 10
+        drop_below = margin / width
+        eps0 = torch.where(eps0 >= margin / max(int((eps0 > 0).sum()), 1), eps0, 0.0)
         flat = p_rows.flatten()  # [n w]
         keep = flat >= drop_below  # [n w]
-        if bool(keep.all()):  # nothing to drop (wide action kernels): the cached structure
+        if not bool((~keep & (flat != 0)).any()):
+            # nothing to drop but exact zeros (wide action kernels, terminal rows): the cached
+            # structure of every candidate entry
             if problem.p_pattern is None:
                 problem.p_pattern = _CSRPattern.from_entries(
                     torch.arange(n).repeat_interleave(width), problem.p_columns.flatten(), n)

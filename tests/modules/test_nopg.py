@@ -318,3 +318,73 @@ def test_sparse_backend_with_several_next_state_samples_matches_dense():
     torch.testing.assert_close(sparse["return_estimate"], dense["return_estimate"],
                                rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(sparse["mu"], dense["mu"], rtol=1e-8, atol=1e-10)
+
+
+NARROW_ACTION = Bandwidths(state=torch.tensor([0.5, 0.5], dtype=F64),
+                           action=torch.tensor([0.02], dtype=F64),
+                           next_state=torch.tensor([0.5, 0.5], dtype=F64))
+
+
+def test_sparse_solve_reduced_to_the_weighted_samples_equals_the_dense_solve():
+    """A narrow action kernel leaves most entries of P below the drop threshold: the sparse
+    backend (here with every sample a neighbour) then solves on the few samples with weight,
+    and q, mu, J and the gradient must still be the dense backend's."""
+    data, s0 = random_problem(n=200, seed=16)
+    actor = deterministic_actor(seed=17)
+    kwargs = dict(gamma=0.9, initial_states=s0, bandwidths=NARROW_ACTION)
+    dense = NOPGLoss(actor, **kwargs)
+    sparse = NOPGLoss(actor, backend="sparse", num_neighbours=200, solver_tol=1e-12, **kwargs)
+    out_dense, out_sparse = dense(data), sparse(data)
+    assert sparse._problem.p_pattern is None  # the reduced path, not the full pattern
+    assert int((out_sparse["mu"] == 0).sum()) > 100  # samples outside A: mu exactly 0
+    torch.testing.assert_close(out_sparse["q"], out_dense["q"], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(out_sparse["mu"], out_dense["mu"], rtol=1e-9, atol=1e-11)
+    torch.testing.assert_close(out_sparse["return_estimate"], out_dense["return_estimate"],
+                               rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(autograd_gradient(sparse, data, actor),
+                               autograd_gradient(dense, data, actor), rtol=1e-7, atol=1e-9)
+
+
+def test_sparse_solve_with_nothing_to_drop_uses_the_cached_pattern():
+    data, s0 = random_problem(n=50, seed=18)
+    actor = deterministic_actor(seed=19)
+    wide = Bandwidths(state=torch.tensor([5.0, 5.0], dtype=F64),
+                      action=torch.tensor([5.0], dtype=F64),
+                      next_state=torch.tensor([5.0, 5.0], dtype=F64))
+    kwargs = dict(gamma=0.9, initial_states=s0, bandwidths=wide)
+    sparse = NOPGLoss(actor, backend="sparse", num_neighbours=50, solver_tol=1e-12, **kwargs)
+    out_sparse = sparse(data)
+    assert sparse._problem.p_pattern is not None
+    out_dense = NOPGLoss(actor, **kwargs)(data)
+    torch.testing.assert_close(out_sparse["q"], out_dense["q"], rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(out_sparse["mu"], out_dense["mu"], rtol=1e-9, atol=1e-11)
+    assert out_sparse["solver_iterations"].tolist()[0] > 0
+    assert out_dense["solver_iterations"].tolist() == [0, 0]
+
+
+def test_sparse_neighbours_are_the_nearest_under_the_state_kernel():
+    data, s0 = random_problem(n=300, seed=20)
+    loss = NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0, backend="sparse",
+                    bandwidths=BANDWIDTHS, num_neighbours=7)
+    loss(data)
+    problem = loss._problem
+    queries = torch.cat([data["next", "observation"], s0])
+    sq = ((queries[:, None] - data["observation"][None]) / BANDWIDTHS.state).pow(2).sum(-1)
+    expected = torch.topk(sq, 7, dim=1, largest=False).indices.sort(dim=1).values
+    assert torch.equal(problem.neighbours, expected)
+    torch.testing.assert_close(problem.log_psi, -0.5 * sq.gather(1, problem.neighbours))
+
+
+def test_scaled_warm_start_is_never_worse_than_zero():
+    from modules.nopg import _scaled_warm_start
+
+    generator = torch.Generator().manual_seed(21)
+    lam = torch.eye(30, dtype=F64) - 0.9 * torch.rand(30, 30, generator=generator,
+                                                      dtype=F64) / 30
+    b = torch.randn(30, generator=generator, dtype=F64)
+    far = 50 * torch.randn(30, generator=generator, dtype=F64)  # a poor previous solution
+    x0 = _scaled_warm_start(lambda x: lam @ x, b, far)
+    assert torch.linalg.vector_norm(b - lam @ x0) <= torch.linalg.vector_norm(b)
+    assert torch.linalg.vector_norm(b - lam @ far) > torch.linalg.vector_norm(b)
+    exact = torch.linalg.solve(lam, b)
+    torch.testing.assert_close(_scaled_warm_start(lambda x: lam @ x, b, exact), exact)
