@@ -22,7 +22,9 @@ and are kept as they are.
 - :func:`validate_dataset` checks a TensorDict against this format (see its docstring for what
   it normalises and what it refuses);
 - :func:`save_dataset` / :func:`load_dataset` store a dataset as a tensordict memory-map folder;
-- :func:`load_npz` reads a NumPy ``.npz`` of flat arrays (e.g. the shipped human demonstrations);
+- :func:`load_npz` reads a NumPy ``.npz`` of flat arrays;
+- :func:`mountaincar_human_demos` loads the shipped human demonstrations of mountain car
+  (``pipeline/data/``, with their source and licence in its README);
 - :func:`dataset_from_rollout` flattens a TorchRL rollout or collector batch;
 - :func:`pendulum_uniform_grid` and :func:`pendulum_random_agent` generate the two Pendulum
   datasets of the thesis' NOPG experiments (section 5.3.4, appendix B.3.2).
@@ -50,6 +52,7 @@ __all__ = [
     "dataset_from_rollout",
     "load_dataset",
     "load_npz",
+    "mountaincar_human_demos",
     "pendulum_random_agent",
     "pendulum_uniform_grid",
     "save_dataset",
@@ -87,6 +90,9 @@ TRAJ_IDS: NestedKey = ("collector", "traj_ids")
 COLLECTOR_MASK: NestedKey = ("collector", "mask")
 
 PENDULUM_ID = "Pendulum-v1"
+
+#: The shipped human demonstrations of ``MountainCarContinuous`` (``pipeline/data/README.md``).
+HUMAN_DEMOS_PATH = Path(__file__).resolve().parent / "data" / "mountaincar_human_demos.npz"
 
 
 class DatasetError(ValueError):
@@ -349,6 +355,19 @@ def load_npz(path: str | os.PathLike[str]) -> TensorDict:
         return validate_dataset(_dataset_from_arrays(arrays))
     except DatasetError as err:
         raise DatasetError(f"{path}: {err}") from err
+
+
+def mountaincar_human_demos(episodes: Sequence[int] | None = None) -> TensorDict:
+    """The ten shipped human demonstrations of ``MountainCarContinuous`` (3,589 transitions,
+    each episode reaching the goal), or the episodes with the given ids (0-9), in that order.
+    """
+    data = load_npz(HUMAN_DEMOS_PATH)
+    if episodes is None:
+        return data
+    unknown = sorted(set(episodes) - set(data[EPISODE].unique().tolist()))
+    if unknown or len(set(episodes)) != len(episodes):
+        raise ValueError(f"episodes must be distinct ids in 0-9, got {list(episodes)}")
+    return torch.cat([data[data[EPISODE] == episode] for episode in episodes])
 
 
 def _dataset_from_arrays(arrays: dict[str, np.ndarray]) -> TensorDict:

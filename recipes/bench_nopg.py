@@ -199,19 +199,6 @@ def dataset_path(out: Path, config: BenchNOPGConfig, n: int) -> Path:
 # --------------------------------------------------------------------------- worker
 
 
-class PendulumPolicy(torch.nn.Module):
-    """The thesis' pendulum policy: ``2 tanh(MLP(s))``, a 3-hidden-1 ReLU MLP."""
-
-    def __init__(self, obs_dim: int = 3, hidden: int = 50, max_torque: float = 2.0) -> None:
-        super().__init__()
-        self.net = torch.nn.Sequential(torch.nn.Linear(obs_dim, hidden), torch.nn.ReLU(),
-                                       torch.nn.Linear(hidden, 1))
-        self.max_torque = max_torque
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return self.max_torque * torch.tanh(self.net(observation))
-
-
 def worker_spec(config: BenchNOPGConfig, setting: Setting, data: Path,
                 profile_dir: Path | None) -> dict[str, Any]:
     """What a worker needs (JSON-ready)."""
@@ -242,14 +229,14 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     from tensordict.nn import TensorDictModule
 
     import modules.nopg as nopg
+    from modules.policies import nopg_actor
     from pipeline.datasets import load_dataset
 
     code = code_version(nopg)
     if spec["torch_threads"] > 0:
         torch.set_num_threads(spec["torch_threads"])
     torch.manual_seed(spec["seed"])
-    policy = PendulumPolicy(hidden=spec["hidden"])
-    actor = TensorDictModule(policy, in_keys=["observation"], out_keys=["action"])
+    actor, _ = nopg_actor(3, 1, hidden=spec["hidden"], max_action=2.0, stochastic=False)
     optimizer = torch.optim.Adam(actor.parameters(), lr=spec["lr"])
     rss_idle = peak_rss_mib()
 

@@ -32,12 +32,10 @@ from typing import Literal
 import pandas as pd
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule
-from torchrl.modules import ProbabilisticActor
-from torchrl.modules.distributions import IndependentNormal
 
 from modules.kernels import cross_validated_bandwidth
 from modules.nopg import Bandwidths, NOPGLoss
+from modules.policies import nopg_actor
 from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid
@@ -117,41 +115,13 @@ def make_dataset(config: NOPGPendulumConfig) -> tuple[TensorDict, Bandwidths]:
     return data, Bandwidths(state=state, action=action, next_state=state)
 
 
-class _Policy(torch.nn.Module):
-    """``2 tanh(f(s))`` and, for NOPG-S, ``sigmoid(g(s))`` from one hidden ReLU layer."""
-
-    def __init__(self, hidden: int, stochastic: bool) -> None:
-        super().__init__()
-        self.stochastic = stochastic
-        self.net = torch.nn.Sequential(torch.nn.Linear(3, hidden), torch.nn.ReLU(),
-                                       torch.nn.Linear(hidden, 2 if stochastic else 1))
-
-    def forward(self, observation: torch.Tensor):
-        out = self.net(observation)  # [B, 1] or [B, 2]
-        mean = MAX_TORQUE * torch.tanh(out[..., :1])
-        return (mean, torch.sigmoid(out[..., 1:])) if self.stochastic else mean
-
-
-def build_actor(config: NOPGPendulumConfig) -> tuple[TensorDictModule, TensorDictModule]:
-    """The actor for the loss and its deterministic (mean) version for evaluation."""
-    stochastic = config.policy == "stochastic"
-    policy = _Policy(config.hidden, stochastic)
-    if not stochastic:
-        actor = TensorDictModule(policy, ["observation"], ["action"])
-        return actor, actor
-    params = TensorDictModule(policy, ["observation"], ["loc", "scale"])
-    actor = ProbabilisticActor(params, in_keys=["loc", "scale"], out_keys=["action"],
-                               distribution_class=IndependentNormal)
-    mean = TensorDictModule(lambda obs: policy(obs)[0], ["observation"], ["action"])
-    return actor, mean
-
-
 def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
     """Optimise the policy on the dataset, evaluate, log and checkpoint; return the metrics."""
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     data, bandwidths = make_dataset(config)
-    actor, greedy = build_actor(config)
+    actor, greedy = nopg_actor(3, 1, hidden=config.hidden, max_action=MAX_TORQUE,
+                               stochastic=config.policy == "stochastic")
     loss = NOPGLoss(actor, gamma=config.gamma, initial_states=torch.tensor([BOTTOM_OBSERVATION]),
                     bandwidths=bandwidths, backend=config.backend,
                     num_neighbours=config.num_neighbours, policy_samples=config.policy_samples,

@@ -19,6 +19,7 @@ from pipeline.datasets import (
     dataset_from_rollout,
     load_dataset,
     load_npz,
+    mountaincar_human_demos,
     pendulum_random_agent,
     pendulum_uniform_grid,
     save_dataset,
@@ -27,8 +28,7 @@ from pipeline.datasets import (
 from pipeline.envs import make_env
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-# ../shared beside the checkout (CI lays a copy of shared/ beside its clone); issue 4 ships it
-HUMAN_DEMOS = REPO_ROOT.parent / "shared" / "datasets" / "mountaincar_human_demos.npz"
+
 
 # Gymnasium's Pendulum-v1 constants (gymnasium/envs/classic_control/pendulum.py)
 G, M, L, DT, MAX_SPEED = 10.0, 1.0, 1.0, 0.05, 8.0
@@ -359,7 +359,7 @@ def test_npz_missing_file(tmp_path: Path) -> None:
 
 
 def test_shipped_human_demos_load_and_match_their_readme() -> None:
-    td = load_npz(HUMAN_DEMOS)
+    td = mountaincar_human_demos()
     assert td.batch_size == (3589,)
     assert td["observation"].shape == (3589, 2) and td["action"].shape == (3589, 1)
     assert td["episode"].unique().tolist() == list(range(10))
@@ -515,3 +515,15 @@ def test_random_agent_errors() -> None:
         pendulum_random_agent(0, seed=0)
     with pytest.raises(ValueError, match="two mixture means"):
         pendulum_random_agent(10, seed=0, means=(0.0,))
+
+
+def test_human_demos_subset_keeps_the_episodes_asked_for_in_order() -> None:
+    td = mountaincar_human_demos([7, 2])
+    full = mountaincar_human_demos()
+    assert td.batch_size[0] == int((full["episode"] == 7).sum() + (full["episode"] == 2).sum())
+    assert td["episode"][0].item() == 7 and td["episode"][-1].item() == 2
+    assert int(td["next", "terminated"].sum()) == 2
+    with pytest.raises(ValueError, match="distinct ids in 0-9"):
+        mountaincar_human_demos([3, 3])
+    with pytest.raises(ValueError, match="distinct ids in 0-9"):
+        mountaincar_human_demos([10])

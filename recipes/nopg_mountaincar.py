@@ -1,0 +1,234 @@
+"""NOPG-D / NOPG-S on mountain car from human demonstrations (thesis section 5.3.4, fig. 5.9).
+
+The policy (one hidden layer of 50 ReLU units, action ``tanh(f(s))``; NOPG-S adds
+``sigma = sigmoid(g(s))``) is optimised with Adam on the NOPG objective of ``demonstrations``
+human-demonstrated episodes drawn at random (with the seed) from the ten shipped with the
+library (``pipeline/data/``), without any interaction with the environment. Settings of
+Table B.6: gamma = 0.99, state bandwidth factors (1, 1) and action factor 50 on the
+cross-validated bandwidths, mu_0 from 15 states of the environment's reset distribution,
+1500 updates. Evaluation: the mean undiscounted return of ``eval_episodes`` greedy episodes
+of ``gym:MountainCarContinuous-v0`` from its own initial-state distribution, against the
+demonstrator's (mean 82.4, best 90.9 over the ten demonstrations).
+
+Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
+``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``: a demonstration
+and NOPG's greedy trajectory from the same initial state in (position, velocity) (figure
+5.9, right). Return against the number of demonstrations over random subsets, with the
+sweep::
+
+    python -m pipeline.sweep recipes.nopg_mountaincar --seeds 0 1 2 3 4 5 6 7 8 9 \\
+        --vary demonstrations=1,2,5,10 --out runs/nopg_mountaincar_demos
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import gymnasium
+import numpy as np
+import pandas as pd
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from modules.nopg import NOPGLoss
+from modules.policies import nopg_actor
+from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.datasets import mountaincar_human_demos
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import CSVLogger, plot_learning_curves, progress
+from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.nopg_mountaincar"
+GYM_ID = "MountainCarContinuous-v0"
+ENV_NAME = f"gym:{GYM_ID}"
+MAX_STEPS = 999  # the environment's time limit
+DEMONSTRATIONS_SHIPPED = 10
+DEMONSTRATOR_MEAN, DEMONSTRATOR_BEST = 82.4, 90.9  # returns of the ten demonstrations
+
+
+@dataclass(frozen=True)
+class NOPGMountainCarConfig(RecipeConfig):
+    demonstrations: int = param(2, "Human demonstrations drawn at random (with the seed) "
+                                   "from the ten shipped.")
+    policy: Literal["deterministic", "stochastic"] = param("deterministic",
+                                                          "NOPG-D or NOPG-S.")
+    gamma: float = param(0.99, "Discount factor (Table B.6).")
+    updates: int = param(1500, "Policy updates (Table B.6).")
+    lr: float = param(1e-2, "Adam learning rate.")
+    hidden: int = param(50, "ReLU units of the policy's hidden layer.")
+    state_factor: tuple[float, ...] = param((1.0, 1.0), "Factors of the cross-validated "
+                                            "(position, velocity) bandwidths (Table B.6).")
+    action_factor: float = param(50.0, "Factor of the cross-validated action bandwidth "
+                                       "(Table B.6).")
+    initial_states: int = param(15, "States of the reset distribution forming mu_0.")
+    backend: Literal["dense", "sparse"] = param("dense", "NOPG backend.")
+    num_neighbours: int = param(50, "Neighbours per query of the sparse backend.")
+    policy_samples: int = param(15, "Monte-Carlo actions per state for NOPG-S (Table B.6).")
+    eval_episodes: int = param(20, "Greedy evaluation episodes.")
+    eval_every: int = param(250, "Updates between evaluations and checkpoints.")
+
+    def validate(self) -> None:
+        require(1 <= self.demonstrations <= DEMONSTRATIONS_SHIPPED,
+                f"demonstrations must be in 1-{DEMONSTRATIONS_SHIPPED}, got "
+                f"{self.demonstrations}")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        for name in ("updates", "hidden", "initial_states", "num_neighbours", "policy_samples",
+                     "eval_episodes", "eval_every"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1")
+        require(self.updates % self.eval_every == 0,
+                f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
+        require(self.lr > 0 and self.action_factor > 0, "lr and action_factor must be > 0")
+        require(len(self.state_factor) == 2 and min(self.state_factor) > 0,
+                f"state_factor needs 2 positive factors, got {self.state_factor}")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(updates=20, eval_every=10, eval_episodes=2),
+    "default": {},
+    "paper": {},
+}
+
+
+def chosen_demonstrations(config: NOPGMountainCarConfig) -> list[int]:
+    """The episode ids of the demonstrations this seed trains on."""
+    generator = torch.Generator().manual_seed(config.seed)
+    order = torch.randperm(DEMONSTRATIONS_SHIPPED, generator=generator)
+    return sorted(order[: config.demonstrations].tolist())
+
+
+def reset_states(count: int, seed: int) -> torch.Tensor:
+    """``[count, 2]`` initial observations drawn by the environment's own reset."""
+    env = gymnasium.make(GYM_ID)
+    states = [env.reset(seed=seed + i)[0] for i in range(count)]
+    env.close()
+    return torch.as_tensor(np.stack(states), dtype=torch.float32)
+
+
+def demonstration_returns(data: TensorDict) -> dict[int, float]:
+    """Undiscounted return of each demonstration in ``data``."""
+    episodes = data["episode"]
+    return {int(e): float(data["next", "reward"][episodes == e].sum())
+            for e in episodes.unique()}
+
+
+def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
+    """Optimise the policy on the demonstrations, evaluate, log and checkpoint."""
+    out = prepare_run_dir(run, RECIPE)
+    seed_everything(config.seed)
+    data = mountaincar_human_demos(chosen_demonstrations(config))
+    actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
+                               stochastic=config.policy == "stochastic")
+    loss = NOPGLoss(actor, gamma=config.gamma,
+                    initial_states=reset_states(config.initial_states, config.seed),
+                    state_factor=config.state_factor, action_factor=config.action_factor,
+                    backend=config.backend, num_neighbours=config.num_neighbours,
+                    policy_samples=config.policy_samples, seed=config.seed)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
+    eval_env = make_env(ENV_NAME)
+    objects = {"actor": actor, "optimizer": optimizer}
+    counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0}
+    if run.resume:
+        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
+    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["updates"] if run.resume else None)
+    bar = progress(total=config.updates, enabled=run.progress, desc="nopg_mountaincar")
+    bar.update(counters["updates"])
+    start = time.perf_counter() - counters["elapsed_s"]
+    while counters["updates"] < config.updates:
+        update_start = time.perf_counter()
+        for _ in range(config.eval_every):
+            result = loss(data)
+            optimizer.zero_grad()
+            result["loss_objective"].backward()
+            optimizer.step()
+            counters["updates"] += 1
+            bar.update(1)
+        counters["update_s"] += time.perf_counter() - update_start
+        returns = evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
+                                  max_steps=MAX_STEPS, seed=config.seed)
+        counters["elapsed_s"] = time.perf_counter() - start
+        logger.log(counters["updates"], {
+            "train/return_estimate": result["return_estimate"].item(),
+            "train/solver_residual": result["solver_residual"].item(),
+            "eval/return_mean": returns.mean().item(),
+            "eval/return_min": returns.min().item(),
+            "time/elapsed_s": counters["elapsed_s"],
+            "time/update_s": counters["update_s"] / counters["updates"],
+        })
+        bar.set_postfix(eval_return=f"{returns.mean().item():.1f}")
+        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
+    bar.close()
+    logger.close()
+    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
+                         out_png=out / "learning_curve.png", labels=[label],
+                         title=f"{label} on mountain car, {config.demonstrations} "
+                               f"demonstration(s); demonstrator mean {DEMONSTRATOR_MEAN}")
+    _plot_phase_space(data, greedy, out / "phase_space.png", label)
+    return pd.read_csv(out / METRICS_FILE)
+
+
+def greedy_trajectory(policy: TensorDictModule, initial: np.ndarray) -> np.ndarray:
+    """``[T, 2]`` states of the greedy policy from the state ``initial`` until the goal or the
+    time limit (Gymnasium's environment, its state set directly)."""
+    env = gymnasium.make(GYM_ID)
+    env.reset(seed=0)
+    env.unwrapped.state = np.asarray(initial, dtype=np.float64)
+    states = [np.asarray(initial)]
+    with torch.no_grad():
+        for _ in range(MAX_STEPS):
+            obs = torch.as_tensor(states[-1], dtype=torch.float32)[None]
+            action = policy(TensorDict({"observation": obs}, [1]))["action"][0].numpy()
+            state, _, terminated, truncated, _ = env.step(action)
+            states.append(state)
+            if terminated or truncated:
+                break
+    env.close()
+    return np.stack(states)
+
+
+def _plot_phase_space(data: TensorDict, policy: TensorDictModule, path, label: str) -> None:
+    from matplotlib.figure import Figure
+
+    first = data["episode"] == data["episode"][0]
+    demo = torch.cat([data["observation"][first], data["next", "observation"][first][-1:]])
+    demo = demo.numpy()
+    learned = greedy_trajectory(policy, demo[0])
+    returns = demonstration_returns(data)
+    fig = Figure(figsize=(6.5, 4.5), layout="constrained")
+    ax = fig.subplots()
+    ax.plot(demo[:, 0], demo[:, 1], label=f"demonstration {int(data['episode'][0])} "
+                                          f"({len(demo) - 1} steps, return "
+                                          f"{returns[int(data['episode'][0])]:.1f})")
+    ax.plot(learned[:, 0], learned[:, 1], label=f"{label} ({len(learned) - 1} steps)")
+    ax.axvline(0.45, color="grey", linestyle="--", linewidth=0.8, label="goal")
+    ax.set_xlabel("position")
+    ax.set_ylabel("velocity")
+    ax.set_title("mountain car: a demonstration and the learned policy from its initial state")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(NOPGMountainCarConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/nopg_mountaincar")
+    metrics = train(run.config, run)
+    config = run.config
+    demos = demonstration_returns(mountaincar_human_demos(chosen_demonstrations(config)))
+    used = ", ".join(f"{episode}: {value:.1f}" for episode, value in demos.items())
+    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    print(f"{label} from {config.demonstrations} demonstration(s) (returns {used}): mean return "
+          f"{metrics['eval/return_mean'].iloc[-1]:.1f} over {config.eval_episodes} episodes "
+          f"after {int(metrics['step'].iloc[-1])} updates; the demonstrator: mean "
+          f"{DEMONSTRATOR_MEAN}, best {DEMONSTRATOR_BEST}. Outputs in {run.out}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

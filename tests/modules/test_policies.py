@@ -1,0 +1,36 @@
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from modules.policies import TanhPolicy, nopg_actor
+
+
+def test_deterministic_policy_is_max_action_times_tanh_of_the_network():
+    torch.manual_seed(0)
+    policy = TanhPolicy(obs_dim=2, act_dim=1, hidden=5, max_action=3.0, stochastic=False)
+    obs = 10 * torch.randn(64, 2)
+    expected = 3.0 * torch.tanh(policy.net(obs))
+    torch.testing.assert_close(policy(obs), expected)
+    assert policy(obs).abs().max() <= 3.0
+
+
+def test_stochastic_policy_has_a_sigmoid_scale_per_action_dimension():
+    torch.manual_seed(1)
+    policy = TanhPolicy(obs_dim=3, act_dim=2, hidden=4, max_action=1.0, stochastic=True)
+    obs = torch.randn(8, 3)
+    mean, scale = policy(obs)
+    raw = policy.net(obs)  # [8, 4]: two mean heads, then two scale heads
+    torch.testing.assert_close(mean, torch.tanh(raw[:, :2]))
+    torch.testing.assert_close(scale, torch.sigmoid(raw[:, 2:]))
+
+
+def test_nopg_actor_pairs_a_stochastic_actor_with_its_mean():
+    torch.manual_seed(2)
+    actor, greedy = nopg_actor(2, 1, hidden=6, max_action=2.0, stochastic=True)
+    td = TensorDict({"observation": torch.randn(5, 2)}, [5])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        mode = actor(td.clone())["action"]
+    torch.testing.assert_close(greedy(td.clone())["action"], mode)
+    assert hasattr(actor, "get_dist") and not hasattr(greedy, "get_dist")
+    deterministic, same = nopg_actor(2, 1, hidden=6, max_action=2.0, stochastic=False)
+    assert deterministic is same
