@@ -22,8 +22,8 @@ sweep::
 
 from __future__ import annotations
 
+import itertools
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -37,13 +37,14 @@ from tensordict.nn import TensorDictModule
 
 from modules.nopg import NOPGLoss
 from modules.policies import nopg_actor
-from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import mountaincar_human_demos
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
-from pipeline.logging import CSVLogger, plot_learning_curves, progress
-from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+from pipeline.logging import plot_learning_curves
+from pipeline.offline import train_offline
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_mountaincar"
 GYM_ID = "MountainCarContinuous-v0"
@@ -97,10 +98,12 @@ PRESETS: dict[str, dict] = {
 
 
 def chosen_demonstrations(config: NOPGMountainCarConfig) -> list[int]:
-    """The episode ids of the demonstrations this seed trains on."""
-    generator = torch.Generator().manual_seed(config.seed)
-    order = torch.randperm(DEMONSTRATIONS_SHIPPED, generator=generator)
-    return sorted(order[: config.demonstrations].tolist())
+    """The episode ids of the demonstrations this seed trains on: the subsets of
+    ``demonstrations`` ids in a fixed random order, seed k taking the k-th (so seeds
+    0, 1, ... draw distinct subsets, up to the number of subsets: 45 pairs)."""
+    subsets = list(itertools.combinations(range(DEMONSTRATIONS_SHIPPED), config.demonstrations))
+    order = torch.randperm(len(subsets), generator=torch.Generator().manual_seed(0))
+    return list(subsets[int(order[config.seed % len(subsets)])])
 
 
 def reset_states(count: int, seed: int) -> torch.Tensor:
@@ -132,39 +135,12 @@ def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
                     policy_samples=config.policy_samples, seed=config.seed)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)
-    objects = {"actor": actor, "optimizer": optimizer}
-    counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0}
-    if run.resume:
-        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
-    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["updates"] if run.resume else None)
-    bar = progress(total=config.updates, enabled=run.progress, desc="nopg_mountaincar")
-    bar.update(counters["updates"])
-    start = time.perf_counter() - counters["elapsed_s"]
-    while counters["updates"] < config.updates:
-        update_start = time.perf_counter()
-        for _ in range(config.eval_every):
-            result = loss(data)
-            optimizer.zero_grad()
-            result["loss_objective"].backward()
-            optimizer.step()
-            counters["updates"] += 1
-            bar.update(1)
-        counters["update_s"] += time.perf_counter() - update_start
-        returns = evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
-                                  max_steps=MAX_STEPS, seed=config.seed)
-        counters["elapsed_s"] = time.perf_counter() - start
-        logger.log(counters["updates"], {
-            "train/return_estimate": result["return_estimate"].item(),
-            "train/solver_residual": result["solver_residual"].item(),
-            "eval/return_mean": returns.mean().item(),
-            "eval/return_min": returns.min().item(),
-            "time/elapsed_s": counters["elapsed_s"],
-            "time/update_s": counters["update_s"] / counters["updates"],
-        })
-        bar.set_postfix(eval_return=f"{returns.mean().item():.1f}")
-        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
-    bar.close()
-    logger.close()
+    train_offline(loss, optimizer, data, objects={"actor": actor, "optimizer": optimizer},
+                  updates=config.updates, eval_every=config.eval_every,
+                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
+                                                   max_steps=MAX_STEPS, seed=config.seed),
+                  out=out, run=run, log_keys=("return_estimate", "solver_residual"),
+                  desc="nopg_mountaincar")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
@@ -210,7 +186,7 @@ def _plot_phase_space(data: TensorDict, policy: TensorDictModule, path, label: s
     ax.axvline(0.45, color="grey", linestyle="--", linewidth=0.8, label="goal")
     ax.set_xlabel("position")
     ax.set_ylabel("velocity")
-    ax.set_title("mountain car: a demonstration and the learned policy from its initial state")
+    ax.set_title("mountain car: a demonstration and NOPG from its first state")
     ax.legend(loc="upper left", fontsize=8)
     fig.savefig(path, dpi=110)
 

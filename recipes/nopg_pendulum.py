@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -36,14 +35,15 @@ from tensordict import TensorDict
 from modules.kernels import cross_validated_bandwidth
 from modules.nopg import Bandwidths, NOPGLoss
 from modules.policies import nopg_actor
-from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
-from pipeline.logging import CSVLogger, plot_learning_curves, progress
+from pipeline.logging import plot_learning_curves
+from pipeline.offline import train_offline
 from pipeline.pendulum import BOTTOM_OBSERVATION, ENV_NAME
-from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_pendulum"
 EVAL_STEPS = 500
@@ -128,39 +128,13 @@ def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
                     seed=config.seed)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME, max_episode_steps=EVAL_STEPS)
-    objects = {"actor": actor, "optimizer": optimizer}
-    counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0}
-    if run.resume:
-        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
-    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["updates"] if run.resume else None)
     initial = None if run.resume else _portrait_values(loss, data)
-    bar = progress(total=config.updates, enabled=run.progress, desc="nopg_pendulum")
-    bar.update(counters["updates"])
-    start = time.perf_counter() - counters["elapsed_s"]
-    while counters["updates"] < config.updates:
-        update_start = time.perf_counter()
-        for _ in range(config.eval_every):
-            result = loss(data)
-            optimizer.zero_grad()
-            result["loss_objective"].backward()
-            optimizer.step()
-            counters["updates"] += 1
-            bar.update(1)
-        counters["update_s"] += time.perf_counter() - update_start
-        returns = evaluate_policy(eval_env, greedy, episodes=1, max_steps=EVAL_STEPS,
-                                  seed=config.seed)
-        counters["elapsed_s"] = time.perf_counter() - start
-        logger.log(counters["updates"], {
-            "train/return_estimate": result["return_estimate"].item(),
-            "train/solver_residual": result["solver_residual"].item(),
-            "eval/return_mean": returns.mean().item(),
-            "time/elapsed_s": counters["elapsed_s"],
-            "time/update_s": counters["update_s"] / counters["updates"],
-        })
-        bar.set_postfix(eval_return=f"{returns.mean().item():.1f}")
-        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
-    bar.close()
-    logger.close()
+    train_offline(loss, optimizer, data, objects={"actor": actor, "optimizer": optimizer},
+                  updates=config.updates, eval_every=config.eval_every,
+                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=1,
+                                                   max_steps=EVAL_STEPS, seed=config.seed),
+                  out=out, run=run, log_keys=("return_estimate", "solver_residual"),
+                  desc="nopg_pendulum")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],

@@ -1,19 +1,25 @@
+import pytest
 import torch
 
+from pipeline import offline
 from pipeline.datasets import mountaincar_human_demos
+from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
     NOPGMountainCarConfig,
     chosen_demonstrations,
     demonstration_returns,
     reset_states,
 )
+from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
+
+SMOKE = ["--preset", "smoke", "--no-progress"]
 
 
 def test_each_seed_draws_distinct_demonstrations_reproducibly():
     pairs = [chosen_demonstrations(NOPGMountainCarConfig(seed=seed)) for seed in range(10)]
     assert all(len(set(pair)) == 2 and set(pair) <= set(range(10)) for pair in pairs)
     assert pairs == [chosen_demonstrations(NOPGMountainCarConfig(seed=s)) for s in range(10)]
-    assert len({tuple(pair) for pair in pairs}) > 5
+    assert len({tuple(pair) for pair in pairs}) == 10  # ten distinct pairs
     assert chosen_demonstrations(NOPGMountainCarConfig(demonstrations=10)) == list(range(10))
 
 
@@ -30,3 +36,24 @@ def test_demonstration_returns_match_the_shipped_readme():
     values = torch.tensor(list(returns.values()))
     assert sorted(returns) == list(range(10))
     assert round(values.mean().item(), 1) == 82.4 and round(values.max().item(), 1) == 90.9
+
+
+def test_same_seed_gives_identical_metrics(tmp_path):
+    a = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "a")])
+    b = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "b")])
+    assert_same_metrics(a, b)
+
+
+def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypatch):
+    argv = [*SMOKE, "--policy", "stochastic", "--updates", "30", "--seed", "1"]
+    logged = assert_crash_and_resume_match(nopg_mountaincar, argv, tmp_path, monkeypatch,
+                                           kill_at_save=2, saver=offline)
+    assert logged == [10, 20]
+
+
+@pytest.mark.slow
+def test_nopg_d_beats_the_demonstrations_it_learns_from(tmp_path):
+    """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2); measured 93.2 (see the
+    note of issue 4), above the best of all ten demonstrations (90.9)."""
+    metrics = nopg_mountaincar.main(["--seed", "3", "--out", str(tmp_path), "--no-progress"])
+    assert metrics["eval/return_mean"].iloc[-1] >= 90.9

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from pipeline import offline
 from pipeline.config import ConfigError
 from recipes import nopg_pendulum
 from recipes.nopg_pendulum import NOPGPendulumConfig, make_dataset
@@ -48,7 +49,7 @@ def test_same_seed_gives_identical_metrics(policy, tmp_path):
 def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypatch):
     argv = [*SMOKE, "--policy", "stochastic", "--updates", "30", "--seed", "1"]
     logged = assert_crash_and_resume_match(nopg_pendulum, argv, tmp_path, monkeypatch,
-                                           kill_at_save=2)
+                                           kill_at_save=2, saver=offline)
     assert logged == [10, 20]
 
 

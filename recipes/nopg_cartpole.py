@@ -1,0 +1,137 @@
+"""NOPG-D / NOPG-S on dm_control cart-pole balance from random-agent data (thesis 5.3.4).
+
+The dataset (``pipeline.cartpole.cartpole_random_agent``): a uniform random force from
+dm_control's near-upright resets, each episode cut once the pole leaves ``max_angle_deg``
+(3 degrees in the thesis). The policy (one hidden layer of 50 ReLU units, force
+``tanh(f(s))`` in dm_control's [-1, 1]; NOPG-S adds ``sigma = sigmoid(g(s))``) is optimised
+with Adam on the NOPG objective of that dataset, without further interaction. Settings of
+Table B.5: gamma = 0.99, unit factors on the cross-validated state bandwidths, action factor
+20, mu_0 from 15 reset states, 2000 updates. Evaluation: ``eval_episodes`` greedy 1000-step
+episodes of ``dmc:cartpole/balance`` (dm_control's return, at most 1000).
+
+Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
+``train/return_estimate``) and ``learning_curve.png``. Return against dataset size over
+seeds, with the sweep::
+
+    python -m pipeline.sweep recipes.nopg_cartpole --seeds 0 1 2 3 4 \\
+        --vary dataset_size=100,250,500,1000,3000,10000 --out runs/nopg_cartpole_sizes
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import pandas as pd
+import torch
+
+from modules.nopg import NOPGLoss
+from modules.policies import nopg_actor
+from pipeline.cartpole import ENV_NAME, EPISODE_STEPS, cartpole_random_agent
+from pipeline.checkpoint import seed_everything
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import plot_learning_curves
+from pipeline.offline import train_offline
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.nopg_cartpole"
+
+
+@dataclass(frozen=True)
+class NOPGCartPoleConfig(RecipeConfig):
+    dataset_size: int = param(3000, "Random-agent transitions.")
+    max_angle_deg: float = param(3.0, "Episodes of the data are cut past this pole angle.")
+    policy: Literal["deterministic", "stochastic"] = param("deterministic",
+                                                          "NOPG-D or NOPG-S.")
+    gamma: float = param(0.99, "Discount factor (Table B.5).")
+    updates: int = param(2000, "Policy updates (Table B.5).")
+    lr: float = param(1e-2, "Adam learning rate.")
+    hidden: int = param(50, "ReLU units of the policy's hidden layer.")
+    state_factor: tuple[float, ...] = param((1.0, 1.0, 1.0, 1.0, 1.0), "Factors of the "
+                                            "cross-validated bandwidths of (cart x, cos, sin, "
+                                            "cart velocity, angular velocity).")
+    action_factor: float = param(20.0, "Factor of the cross-validated action bandwidth "
+                                       "(Table B.5).")
+    initial_states: int = param(15, "Reset states forming mu_0 (Table B.5).")
+    backend: Literal["dense", "sparse"] = param("sparse", "NOPG backend.")
+    num_neighbours: int = param(50, "Neighbours per query of the sparse backend.")
+    policy_samples: int = param(10, "Monte-Carlo actions per state for NOPG-S (Table B.5).")
+    eval_episodes: int = param(5, "Greedy 1000-step evaluation episodes.")
+    eval_every: int = param(500, "Updates between evaluations and checkpoints.")
+
+    def validate(self) -> None:
+        require(self.dataset_size >= 2, f"dataset_size must be >= 2, got {self.dataset_size}")
+        require(self.max_angle_deg > 0, f"max_angle_deg must be > 0, got {self.max_angle_deg}")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        for name in ("updates", "hidden", "initial_states", "num_neighbours", "policy_samples",
+                     "eval_episodes", "eval_every"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1")
+        require(self.updates % self.eval_every == 0,
+                f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
+        require(self.lr > 0 and self.action_factor > 0, "lr and action_factor must be > 0")
+        require(len(self.state_factor) == 5 and min(self.state_factor) > 0,
+                f"state_factor needs 5 positive factors, got {self.state_factor}")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(dataset_size=200, updates=20, eval_every=10, eval_episodes=1),
+    "default": {},
+    "paper": {},
+}
+
+
+def reset_states(count: int, seed: int) -> torch.Tensor:
+    """``[count, 5]`` observations of the task's own (near-upright) reset."""
+    env = make_env(ENV_NAME)
+    env.set_seed(seed)
+    states = torch.stack([env.reset()["observation"] for _ in range(count)])
+    env.close()
+    return states
+
+
+def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
+    """Optimise the policy on the dataset, evaluate, log and checkpoint; return the metrics."""
+    out = prepare_run_dir(run, RECIPE)
+    seed_everything(config.seed)
+    data = cartpole_random_agent(config.dataset_size, seed=config.seed,
+                                 max_angle_deg=config.max_angle_deg)
+    actor, greedy = nopg_actor(5, 1, hidden=config.hidden, max_action=1.0,
+                               stochastic=config.policy == "stochastic")
+    loss = NOPGLoss(actor, gamma=config.gamma,
+                    initial_states=reset_states(config.initial_states, config.seed),
+                    state_factor=config.state_factor, action_factor=config.action_factor,
+                    backend=config.backend, num_neighbours=config.num_neighbours,
+                    policy_samples=config.policy_samples, seed=config.seed)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
+    eval_env = make_env(ENV_NAME)
+    train_offline(loss, optimizer, data, objects={"actor": actor, "optimizer": optimizer},
+                  updates=config.updates, eval_every=config.eval_every,
+                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
+                                                   max_steps=EPISODE_STEPS, seed=config.seed),
+                  out=out, run=run, log_keys=("return_estimate", "solver_residual"),
+                  desc="nopg_cartpole")
+    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
+                         out_png=out / "learning_curve.png", labels=[label],
+                         title=f"{label} on cart-pole balance, {config.dataset_size} "
+                               "random-agent transitions")
+    return pd.read_csv(out / METRICS_FILE)
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(NOPGCartPoleConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/nopg_cartpole")
+    metrics = train(run.config, run)
+    print(f"1000-step return on {ENV_NAME}: {metrics['eval/return_mean'].iloc[-1]:.1f} "
+          f"(mean of {run.config.eval_episodes}) after {int(metrics['step'].iloc[-1])} updates "
+          f"on {run.config.dataset_size} random transitions "
+          f"({metrics['time/update_s'].iloc[-1]:.4f} s per update); outputs in {run.out}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

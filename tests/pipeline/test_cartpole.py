@@ -1,0 +1,44 @@
+import math
+
+import pytest
+import torch
+
+from pipeline.cartpole import ENV_NAME, cartpole_random_agent, pole_angle
+from pipeline.envs import make_env
+
+
+def test_random_agent_episodes_end_when_the_pole_leaves_the_band():
+    data = cartpole_random_agent(400, seed=0, max_angle_deg=3.0)
+    assert data.batch_size == (400,)
+    assert data["observation"].shape == (400, 5) and data["action"].shape == (400, 1)
+    assert bool((data["action"].abs() <= 1).all())
+    angles = torch.atan2(data["observation"][:, 2], data["observation"][:, 1])
+    next_angles = torch.atan2(data["next", "observation"][:, 2], data["next", "observation"][:, 1])
+    # every state is inside the band; a transition that leaves it is terminal, and only those
+    assert bool((angles.abs() <= math.radians(3.0)).all())
+    fell = data["next", "terminated"].squeeze(-1)
+    assert torch.equal(fell, next_angles.abs() > math.radians(3.0))
+    # episodes are consecutive steps: each ends at its only done row (the last may be cut short)
+    done = data["next", "done"].squeeze(-1)
+    assert bool(done[-1]) and torch.equal(done | ~fell, torch.ones(400, dtype=torch.bool))
+    last_rows = torch.nonzero(done).squeeze(-1)
+    assert last_rows.numel() == int(data["episode"].max()) + 1
+    within = data["episode"][1:] == data["episode"][:-1]
+    assert torch.equal(data["observation"][1:][within], data["next", "observation"][:-1][within])
+
+
+def test_random_agent_is_reproducible_and_refuses_bad_arguments():
+    first = cartpole_random_agent(50, seed=3)
+    assert torch.equal(first["observation"], cartpole_random_agent(50, seed=3)["observation"])
+    assert not torch.equal(first["observation"], cartpole_random_agent(50, seed=4)["observation"])
+    with pytest.raises(ValueError, match="num_samples must be >= 2"):
+        cartpole_random_agent(1, seed=0)
+    with pytest.raises(ValueError, match="max_angle_deg must be > 0"):
+        cartpole_random_agent(10, seed=0, max_angle_deg=0.0)
+
+
+def test_observations_are_laid_out_as_the_evaluation_env_lays_them_out():
+    observation = make_env(ENV_NAME).reset()["observation"]  # near upright
+    assert observation.shape == (5,)
+    assert observation[1].item() == pytest.approx(1.0, abs=1e-3)  # cos of the pole angle
+    assert abs(pole_angle(observation.numpy())) < math.radians(3.0)
