@@ -5,8 +5,10 @@ dm_control's near-upright resets, each episode cut once the pole leaves ``max_an
 (3 degrees in the thesis). The policy (one hidden layer of 50 ReLU units, force
 ``tanh(f(s))`` in dm_control's [-1, 1]; NOPG-S adds ``sigma = sigmoid(g(s))``) is optimised
 with Adam on the NOPG objective of that dataset, without further interaction. Settings of
-Table B.5: gamma = 0.99, unit factors on the cross-validated state bandwidths, action factor
-20, mu_0 from 15 reset states, 2000 updates. Evaluation: ``eval_episodes`` greedy 1000-step
+Table B.5 (gamma = 0.99, action factor 20, mu_0 from 15 reset states, 2000 updates) except
+the state bandwidths: 4 times the cross-validated ones (per-dimension cross-validation
+picks bandwidths fit for one dimension, too narrow for the product kernel over five; with
+the thesis's unit factors the return fell to ~500). Evaluation: ``eval_episodes`` greedy 1000-step
 episodes of ``dmc:cartpole/balance`` (dm_control's return, at most 1000).
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
@@ -51,7 +53,7 @@ class NOPGCartPoleConfig(RecipeConfig):
     updates: int = param(2000, "Policy updates (Table B.5).")
     lr: float = param(1e-2, "Adam learning rate.")
     hidden: int = param(50, "ReLU units of the policy's hidden layer.")
-    state_factor: tuple[float, ...] = param((1.0, 1.0, 1.0, 1.0, 1.0), "Factors of the "
+    state_factor: tuple[float, ...] = param((4.0, 4.0, 4.0, 4.0, 4.0), "Factors of the "
                                             "cross-validated bandwidths of (cart x, cos, sin, "
                                             "cart velocity, angular velocity).")
     action_factor: float = param(20.0, "Factor of the cross-validated action bandwidth "
