@@ -32,6 +32,7 @@ and are kept as they are.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import shutil
@@ -93,6 +94,7 @@ PENDULUM_ID = "Pendulum-v1"
 
 #: The shipped human demonstrations of ``MountainCarContinuous`` (``pipeline/data/README.md``).
 HUMAN_DEMOS_PATH = Path(__file__).resolve().parent / "data" / "mountaincar_human_demos.npz"
+HUMAN_DEMOS_EPISODES = 10
 
 
 class DatasetError(ValueError):
@@ -368,6 +370,21 @@ def mountaincar_human_demos(episodes: Sequence[int] | None = None) -> TensorDict
     if unknown or len(set(episodes)) != len(episodes):
         raise ValueError(f"episodes must be distinct ids in 0-9, got {list(episodes)}")
     return torch.cat([data[data[EPISODE] == episode] for episode in episodes])
+
+
+def demonstration_subset(size: int, index: int) -> list[int]:
+    """The ids of the ``index``-th subset of ``size`` of the ten shipped demonstrations: all
+    such subsets in one fixed random order, so indices 0, 1, ... (a recipe's seeds) draw
+    distinct subsets, up to their number (10 singletons, 45 pairs), then wrap around.
+
+    Raises:
+        ValueError: if ``size`` is not in 1-10.
+    """
+    if not 1 <= size <= HUMAN_DEMOS_EPISODES:
+        raise ValueError(f"size must be in 1-{HUMAN_DEMOS_EPISODES}, got {size}")
+    subsets = list(itertools.combinations(range(HUMAN_DEMOS_EPISODES), size))
+    order = torch.randperm(len(subsets), generator=torch.Generator().manual_seed(0))
+    return list(subsets[int(order[index % len(subsets)])])
 
 
 def _dataset_from_arrays(arrays: dict[str, np.ndarray]) -> TensorDict:

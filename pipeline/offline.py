@@ -1,12 +1,15 @@
-"""The loop of offline training: gradient steps of a loss on one fixed dataset.
+"""The loop of offline training: gradient steps on one fixed dataset, evaluated as they go.
 
 Every ``eval_every`` updates the policy is evaluated, a row is logged to ``metrics.csv`` and a
 checkpoint is written, so a killed run resumes (``--resume``) where its last checkpoint was
-and ends with the same metrics as an uninterrupted one.
+and ends with the same metrics as an uninterrupted one. :func:`gradient_step` builds the
+update of a TorchRL loss: the whole dataset per step (NOPG) or a minibatch sampled from a
+replay buffer (the offline actor-critic baselines).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -19,21 +22,54 @@ from pipeline.config import Run
 from pipeline.logging import CSVLogger, progress
 from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE
 
+#: One update: called with the 0-based index of the update, returns the scalars to log.
+Update = Callable[[int], dict[str, float]]
 
-def train_offline(loss: Callable[[TensorDictBase], TensorDictBase],
-                  optimizer: torch.optim.Optimizer, data: TensorDictBase, *,
-                  objects: dict, updates: int, eval_every: int,
-                  evaluate: Callable[[], torch.Tensor], out: Path, run: Run,
-                  log_keys: Sequence[str] = (), desc: str = "train") -> None:
-    """Minimise ``loss(data)["loss_objective"]`` for ``updates`` steps of ``optimizer``.
 
-    ``evaluate()`` returns the returns ``[episodes]`` of the current policy; every
-    ``eval_every`` updates the row ``eval/return_mean``, ``eval/return_min``,
-    ``train/<key>`` for each ``key`` of ``log_keys`` in the last loss output,
-    ``time/elapsed_s`` and ``time/update_s`` (the mean seconds per update, evaluations left
-    out) is logged, then ``objects`` (modules and optimisers by name) are checkpointed.
+def gradient_step(loss: Callable[[TensorDictBase], TensorDictBase],
+                  sample: Callable[[], TensorDictBase],
+                  optimizers: Sequence[tuple[torch.optim.Optimizer, int]], *,
+                  log_keys: Sequence[str] = (),
+                  after_step: Callable[[], None] | None = None) -> Update:
+    """The update that backpropagates the sum of every ``loss_*`` entry of
+    ``loss(sample())`` and steps each ``(optimizer, every)`` of ``optimizers`` on the updates
+    whose index is a multiple of ``every`` (TD3's delayed actor: ``every = 2``), then calls
+    ``after_step`` (a target-network update); it returns ``{key: value}`` of ``log_keys``.
+
+    Summing the ``loss_*`` entries is the same as stepping each on its own: TorchRL's
+    actor-critic losses detach the critic inside the actor's loss and the actor inside the
+    critic's target, and every optimizer owns its own parameters.
     """
-    counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0}
+    def update(index: int) -> dict[str, float]:
+        result = loss(sample())
+        total = sum(value for key, value in result.items() if key.startswith("loss_"))
+        for optimizer, _ in optimizers:
+            optimizer.zero_grad()
+        total.backward()
+        for optimizer, every in optimizers:
+            if index % every == 0:
+                optimizer.step()
+        if after_step is not None:
+            after_step()
+        return {key: result[key].item() for key in log_keys}
+
+    return update
+
+
+def train_offline(update: Update, *, objects: dict, updates: int, eval_every: int,
+                  evaluate: Callable[[], torch.Tensor], out: Path, run: Run,
+                  desc: str = "train") -> None:
+    """Call ``update`` ``updates`` times, evaluating every ``eval_every`` updates.
+
+    ``evaluate()`` returns the returns ``[episodes]`` of the current policy; each evaluation
+    logs the row ``train/<key>`` for every scalar of the last update, ``eval/return_mean``,
+    ``eval/return_min``, ``eval/return_best`` (the best ``eval/return_mean`` so far: the
+    policy a practitioner keeps by checking it on the system, as the thesis does for offline
+    DDPG), ``time/elapsed_s`` and ``time/update_s`` (the mean seconds per update,
+    evaluations left out), then checkpoints ``objects`` (modules, optimisers, buffers by
+    name).
+    """
+    counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0, "best_return": -math.inf}
     if run.resume:
         counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
     logger = CSVLogger(out / METRICS_FILE, resume_step=counters["updates"] if run.resume else None)
@@ -43,19 +79,18 @@ def train_offline(loss: Callable[[TensorDictBase], TensorDictBase],
     while counters["updates"] < updates:
         update_start = time.perf_counter()
         for _ in range(eval_every):
-            result = loss(data)
-            optimizer.zero_grad()
-            result["loss_objective"].backward()
-            optimizer.step()
+            scalars = update(counters["updates"])
             counters["updates"] += 1
             bar.update(1)
         counters["update_s"] += time.perf_counter() - update_start
         returns = evaluate()
+        counters["best_return"] = max(counters["best_return"], returns.mean().item())
         counters["elapsed_s"] = time.perf_counter() - start
         logger.log(counters["updates"], {
-            **{f"train/{key}": result[key].item() for key in log_keys},
+            **{f"train/{key}": value for key, value in scalars.items()},
             "eval/return_mean": returns.mean().item(),
             "eval/return_min": returns.min().item(),
+            "eval/return_best": counters["best_return"],
             "time/elapsed_s": counters["elapsed_s"],
             "time/update_s": counters["update_s"] / counters["updates"],
         })

@@ -37,7 +37,7 @@ from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import train_offline
+from pipeline.offline import gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_cartpole"
@@ -110,12 +110,13 @@ def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
                     policy_samples=config.policy_samples, seed=config.seed)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)
-    train_offline(loss, optimizer, data, objects={"actor": actor, "optimizer": optimizer},
+    update = gradient_step(loss, lambda: data, [(optimizer, 1)],
+                           log_keys=("return_estimate", "solver_residual"))
+    train_offline(update, objects={"actor": actor, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
                                                    max_steps=EPISODE_STEPS, seed=config.seed),
-                  out=out, run=run, log_keys=("return_estimate", "solver_residual"),
-                  desc="nopg_cartpole")
+                  out=out, run=run, desc="nopg_cartpole")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],

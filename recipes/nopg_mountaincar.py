@@ -22,7 +22,6 @@ sweep::
 
 from __future__ import annotations
 
-import itertools
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -39,18 +38,21 @@ from modules.nopg import NOPGLoss
 from modules.policies import nopg_actor
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
-from pipeline.datasets import mountaincar_human_demos
+from pipeline.datasets import (
+    HUMAN_DEMOS_EPISODES,
+    demonstration_subset,
+    mountaincar_human_demos,
+)
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import train_offline
+from pipeline.offline import gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_mountaincar"
 GYM_ID = "MountainCarContinuous-v0"
 ENV_NAME = f"gym:{GYM_ID}"
 MAX_STEPS = 999  # the environment's time limit
-DEMONSTRATIONS_SHIPPED = 10
 DEMONSTRATOR_MEAN, DEMONSTRATOR_BEST = 82.4, 90.9  # returns of the ten demonstrations
 
 
@@ -76,8 +78,8 @@ class NOPGMountainCarConfig(RecipeConfig):
     eval_every: int = param(250, "Updates between evaluations and checkpoints.")
 
     def validate(self) -> None:
-        require(1 <= self.demonstrations <= DEMONSTRATIONS_SHIPPED,
-                f"demonstrations must be in 1-{DEMONSTRATIONS_SHIPPED}, got "
+        require(1 <= self.demonstrations <= HUMAN_DEMOS_EPISODES,
+                f"demonstrations must be in 1-{HUMAN_DEMOS_EPISODES}, got "
                 f"{self.demonstrations}")
         require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
         for name in ("updates", "hidden", "initial_states", "num_neighbours", "policy_samples",
@@ -95,15 +97,6 @@ PRESETS: dict[str, dict] = {
     "default": {},
     "paper": {},
 }
-
-
-def chosen_demonstrations(config: NOPGMountainCarConfig) -> list[int]:
-    """The episode ids of the demonstrations this seed trains on: the subsets of
-    ``demonstrations`` ids in a fixed random order, seed k taking the k-th (so seeds
-    0, 1, ... draw distinct subsets, up to the number of subsets: 45 pairs)."""
-    subsets = list(itertools.combinations(range(DEMONSTRATIONS_SHIPPED), config.demonstrations))
-    order = torch.randperm(len(subsets), generator=torch.Generator().manual_seed(0))
-    return list(subsets[int(order[config.seed % len(subsets)])])
 
 
 def reset_states(count: int, seed: int) -> torch.Tensor:
@@ -125,7 +118,7 @@ def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
     """Optimise the policy on the demonstrations, evaluate, log and checkpoint."""
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
-    data = mountaincar_human_demos(chosen_demonstrations(config))
+    data = mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
     actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.policy == "stochastic")
     loss = NOPGLoss(actor, gamma=config.gamma,
@@ -135,12 +128,13 @@ def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
                     policy_samples=config.policy_samples, seed=config.seed)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)
-    train_offline(loss, optimizer, data, objects={"actor": actor, "optimizer": optimizer},
+    update = gradient_step(loss, lambda: data, [(optimizer, 1)],
+                           log_keys=("return_estimate", "solver_residual"))
+    train_offline(update, objects={"actor": actor, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
                                                    max_steps=MAX_STEPS, seed=config.seed),
-                  out=out, run=run, log_keys=("return_estimate", "solver_residual"),
-                  desc="nopg_mountaincar")
+                  out=out, run=run, desc="nopg_mountaincar")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
@@ -196,7 +190,8 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                     default_out="runs/nopg_mountaincar")
     metrics = train(run.config, run)
     config = run.config
-    demos = demonstration_returns(mountaincar_human_demos(chosen_demonstrations(config)))
+    subset = demonstration_subset(config.demonstrations, config.seed)
+    demos = demonstration_returns(mountaincar_human_demos(subset))
     used = ", ".join(f"{episode}: {value:.1f}" for episode, value in demos.items())
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     print(f"{label} from {config.demonstrations} demonstration(s) (returns {used}): mean return "

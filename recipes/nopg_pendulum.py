@@ -41,7 +41,7 @@ from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import train_offline
+from pipeline.offline import gradient_step, train_offline
 from pipeline.pendulum import BOTTOM_OBSERVATION, ENV_NAME
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
@@ -129,12 +129,13 @@ def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME, max_episode_steps=EVAL_STEPS)
     initial = None if run.resume else _portrait_values(loss, data)
-    train_offline(loss, optimizer, data, objects={"actor": actor, "optimizer": optimizer},
+    update = gradient_step(loss, lambda: data, [(optimizer, 1)],
+                           log_keys=("return_estimate", "solver_residual"))
+    train_offline(update, objects={"actor": actor, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=1,
                                                    max_steps=EVAL_STEPS, seed=config.seed),
-                  out=out, run=run, log_keys=("return_estimate", "solver_residual"),
-                  desc="nopg_pendulum")
+                  out=out, run=run, desc="nopg_pendulum")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],

@@ -17,6 +17,7 @@ from pipeline.datasets import (
     REQUIRED_KEYS,
     DatasetError,
     dataset_from_rollout,
+    demonstration_subset,
     load_dataset,
     load_npz,
     mountaincar_human_demos,
@@ -527,3 +528,19 @@ def test_human_demos_subset_keeps_the_episodes_asked_for_in_order() -> None:
         mountaincar_human_demos([3, 3])
     with pytest.raises(ValueError, match="distinct ids in 0-9"):
         mountaincar_human_demos([10])
+
+
+def test_demonstration_subsets_are_distinct_per_index_and_reproducible():
+    pairs = [demonstration_subset(2, index) for index in range(10)]
+    assert all(len(set(pair)) == 2 and set(pair) <= set(range(10)) for pair in pairs)
+    assert pairs == [demonstration_subset(2, index) for index in range(10)]
+    assert len({tuple(pair) for pair in pairs}) == 10
+    assert demonstration_subset(2, 45) == demonstration_subset(2, 0)  # 45 pairs, then wraps
+    assert demonstration_subset(10, 3) == list(range(10))
+    assert sorted(demonstration_subset(1, index)[0] for index in range(10)) == list(range(10))
+
+
+@pytest.mark.parametrize("size", [0, 11])
+def test_demonstration_subset_rejects_impossible_sizes(size):
+    with pytest.raises(ValueError, match="size must be in 1-10"):
+        demonstration_subset(size, 0)

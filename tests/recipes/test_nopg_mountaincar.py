@@ -5,22 +5,12 @@ from pipeline import offline
 from pipeline.datasets import mountaincar_human_demos
 from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
-    NOPGMountainCarConfig,
-    chosen_demonstrations,
     demonstration_returns,
     reset_states,
 )
 from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
 
 SMOKE = ["--preset", "smoke", "--no-progress"]
-
-
-def test_each_seed_draws_distinct_demonstrations_reproducibly():
-    pairs = [chosen_demonstrations(NOPGMountainCarConfig(seed=seed)) for seed in range(10)]
-    assert all(len(set(pair)) == 2 and set(pair) <= set(range(10)) for pair in pairs)
-    assert pairs == [chosen_demonstrations(NOPGMountainCarConfig(seed=s)) for s in range(10)]
-    assert len({tuple(pair) for pair in pairs}) == 10  # ten distinct pairs
-    assert chosen_demonstrations(NOPGMountainCarConfig(demonstrations=10)) == list(range(10))
 
 
 def test_initial_states_follow_the_reset_distribution():

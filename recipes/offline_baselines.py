@@ -1,0 +1,205 @@
+"""Offline actor-critic baselines on NOPG's datasets: DDPG, TD3+BC and IQL (TorchRL's losses).
+
+The baselines a practitioner tries first against NOPG (thesis 5.3.4), trained on exactly the
+data ``recipes.nopg_cartpole`` and ``recipes.nopg_mountaincar`` train on for the same seed
+(cart-pole: ``dataset_size`` random-agent transitions; mountain car: the seed's subset of
+``demonstrations`` human demonstrations), without any interaction with the environment:
+
+- ``ddpg``: TorchRL's ``DDPGLoss`` on the fixed buffer (target actor and critic, soft
+  updates). As in the thesis, its figure is the best policy found during training
+  (``eval/return_best``): offline DDPG diverges, and checking every policy on the system is
+  how it is used.
+- ``td3bc``: ``TD3BCLoss`` (Fujimoto & Gu, 2021): TD3 with twin critics, target-policy noise
+  and a delayed actor whose loss adds ``(a - a_data)^2`` with weight ``alpha`` normalised
+  by the critic's scale.
+- ``iql``: ``IQLLoss`` (Kostrikov et al., 2022): an expectile value function, twin critics
+  bootstrapped from it, and advantage-weighted regression of the actor on the data.
+
+The policy is NOPG's (``modules/policies.py``: one hidden layer of ``hidden`` ReLU units, a
+``tanh`` bounded action); IQL needs a density, so it takes NOPG-S's Gaussian head (mean
+``tanh(f(s))``, standard deviation ``sigmoid(g(s))``) and is evaluated by its mean. Critics:
+MLPs of ``critic_hidden`` ReLU units over (observation, action). Evaluation: the mean return of
+``eval_episodes`` greedy episodes from the same initial states as the NOPG recipes
+(cart-pole: 1000 steps of ``dmc:cartpole/balance``; mountain car: ``gym:MountainCarContinuous-v0``
+to its time limit).
+
+Outputs: ``metrics.csv`` (``eval/return_mean``, ``eval/return_best``, the last update's losses
+every ``eval_every`` updates) and ``learning_curve.png``. Return against dataset size, with
+the sweep::
+
+    python -m pipeline.sweep recipes.offline_baselines --seeds 0 1 2 3 4 \\
+        --vary algo=ddpg,td3bc,iql --vary dataset_size=100,300,1000,3000,10000 \\
+        --out runs/offline_baselines_cartpole
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import pandas as pd
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, ValueOperator
+from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
+
+from modules.policies import nopg_actor
+from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
+from pipeline.cartpole import EPISODE_STEPS as CARTPOLE_STEPS
+from pipeline.cartpole import cartpole_random_agent
+from pipeline.checkpoint import seed_everything
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mountaincar_human_demos
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import plot_learning_curves
+from pipeline.offline import gradient_step, train_offline
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.offline_baselines"
+MOUNTAINCAR_ENV = "gym:MountainCarContinuous-v0"
+MOUNTAINCAR_STEPS = 999  # the environment's time limit
+OBSERVATION_DIMS = {"cartpole": 5, "mountaincar": 2}
+LABELS = {"ddpg": "offline DDPG", "td3bc": "TD3+BC", "iql": "IQL"}
+LOG_KEYS = {"ddpg": ("loss_actor", "loss_value", "pred_value_max"),
+            "td3bc": ("loss_actor", "loss_qvalue", "bc_loss"),
+            "iql": ("loss_actor", "loss_qvalue", "loss_value", "entropy")}
+
+
+@dataclass(frozen=True)
+class OfflineBaselinesConfig(RecipeConfig):
+    algo: Literal["ddpg", "td3bc", "iql"] = param("td3bc", "Offline learner.")
+    task: Literal["cartpole", "mountaincar"] = param("cartpole", "Dataset and evaluation task.")
+    dataset_size: int = param(3000, "Cart-pole: random-agent transitions.")
+    max_angle_deg: float = param(3.0, "Cart-pole: episodes of the data are cut past this "
+                                      "pole angle.")
+    demonstrations: int = param(2, "Mountain car: human demonstrations (the seed's subset).")
+    updates: int = param(10_000, "Gradient updates.")
+    batch_size: int = param(256, "Transitions per update, sampled uniformly from the data.")
+    actor_lr: float = param(3e-4, "Adam learning rate of the actor.")
+    critic_lr: float = param(3e-4, "Adam learning rate of the critics (and IQL's value).")
+    hidden: int = param(50, "ReLU units of the policy's hidden layer (NOPG's policy).")
+    critic_hidden: tuple[int, ...] = param((256, 256), "Hidden layer widths of the critics.")
+    gamma: float = param(0.99, "Discount factor.")
+    tau: float = param(0.005, "Soft target-update rate.")
+    policy_delay: int = param(2, "TD3+BC: critic updates per actor update.")
+    td3bc_alpha: float = param(2.5, "TD3+BC: weight of the Q term against behaviour cloning.")
+    iql_expectile: float = param(0.7, "IQL: expectile of the value function.")
+    iql_temperature: float = param(3.0, "IQL: inverse temperature of the advantage weights.")
+    eval_episodes: int = param(5, "Greedy evaluation episodes.")
+    eval_every: int = param(1000, "Updates between evaluations and checkpoints.")
+
+    def validate(self) -> None:
+        require(self.dataset_size >= 2, f"dataset_size must be >= 2, got {self.dataset_size}")
+        require(self.max_angle_deg > 0, f"max_angle_deg must be > 0, got {self.max_angle_deg}")
+        require(1 <= self.demonstrations <= HUMAN_DEMOS_EPISODES,
+                f"demonstrations must be in 1-{HUMAN_DEMOS_EPISODES}, got {self.demonstrations}")
+        for name in ("updates", "batch_size", "hidden", "policy_delay", "eval_episodes",
+                     "eval_every"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.updates % self.eval_every == 0,
+                f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
+        require(all(width >= 1 for width in self.critic_hidden), "critic_hidden must be positive")
+        require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        require(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau}")
+        require(self.td3bc_alpha > 0, f"td3bc_alpha must be > 0, got {self.td3bc_alpha}")
+        require(0 < self.iql_expectile < 1,
+                f"iql_expectile must be in (0, 1), got {self.iql_expectile}")
+        require(self.iql_temperature > 0,
+                f"iql_temperature must be > 0, got {self.iql_temperature}")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(dataset_size=300, updates=40, eval_every=20, batch_size=32,
+                  critic_hidden=(32, 32), eval_episodes=1),
+    "default": {},
+    "paper": dict(updates=100_000, eval_every=5000),
+}
+
+
+def load_data(config: OfflineBaselinesConfig) -> TensorDict:
+    """The dataset the NOPG recipe of ``config.task`` trains on for ``config.seed``."""
+    if config.task == "cartpole":
+        return cartpole_random_agent(config.dataset_size, seed=config.seed,
+                                     max_angle_deg=config.max_angle_deg)
+    return mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
+
+
+def critic(config: OfflineBaselinesConfig, in_keys: list[str], in_features: int) -> ValueOperator:
+    """An MLP critic ``[B, in_features] -> [B, 1]`` reading ``in_keys`` (concatenated)."""
+    return ValueOperator(MLP(in_features=in_features, out_features=1,
+                             num_cells=list(config.critic_hidden),
+                             activation_class=torch.nn.ReLU), in_keys=in_keys)
+
+
+def build_loss(config: OfflineBaselinesConfig) -> tuple[LossModule, torch.nn.Module]:
+    """The TorchRL loss of ``config.algo`` (its networks inside) and the greedy policy."""
+    obs_dim = OBSERVATION_DIMS[config.task]
+    actor, greedy = nopg_actor(obs_dim, 1, hidden=config.hidden, max_action=1.0,
+                               stochastic=config.algo == "iql")
+    q_value = critic(config, ["observation", "action"], obs_dim + 1)
+    if config.algo == "ddpg":
+        loss = DDPGLoss(actor, q_value, delay_actor=True, delay_value=True)
+    elif config.algo == "td3bc":
+        loss = TD3BCLoss(actor, q_value, bounds=(-1.0, 1.0), alpha=config.td3bc_alpha)
+    else:
+        loss = IQLLoss(actor, q_value, critic(config, ["observation"], obs_dim),
+                       expectile=config.iql_expectile, temperature=config.iql_temperature)
+    loss.make_value_estimator(gamma=config.gamma)
+    return loss, greedy
+
+
+def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
+    """Train on the fixed dataset, evaluate, log and checkpoint; return the metrics."""
+    out = prepare_run_dir(run, RECIPE)
+    seed_everything(config.seed)
+    data = load_data(config)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]),
+                                    batch_size=config.batch_size)
+    buffer.extend(data)
+    loss, greedy = build_loss(config)
+    actor_params = list(loss.actor_network_params.values(True, True))
+    actor_ids = {id(p) for p in actor_params}
+    critic_params = [p for p in loss.parameters() if id(p) not in actor_ids]
+    actor_optimizer = torch.optim.Adam(actor_params, lr=config.actor_lr)
+    critic_optimizer = torch.optim.Adam(critic_params, lr=config.critic_lr)
+    target_updater = SoftUpdate(loss, tau=config.tau)
+    actor_every = config.policy_delay if config.algo == "td3bc" else 1
+    update = gradient_step(loss, buffer.sample,
+                           [(critic_optimizer, 1), (actor_optimizer, actor_every)],
+                           log_keys=LOG_KEYS[config.algo], after_step=target_updater.step)
+    env_name, max_steps = ((CARTPOLE_ENV, CARTPOLE_STEPS) if config.task == "cartpole"
+                           else (MOUNTAINCAR_ENV, MOUNTAINCAR_STEPS))
+    eval_env = make_env(env_name)
+    train_offline(update, objects={"loss": loss, "actor_optimizer": actor_optimizer,
+                                   "critic_optimizer": critic_optimizer},
+                  updates=config.updates, eval_every=config.eval_every,
+                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
+                                                   max_steps=max_steps, seed=config.seed),
+                  out=out, run=run, desc=f"{config.algo}_{config.task}")
+    plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
+                         out_png=out / "learning_curve.png", labels=[LABELS[config.algo]],
+                         title=f"{LABELS[config.algo]} on {config.task}, {data.shape[0]} "
+                               "offline transitions")
+    return pd.read_csv(out / METRICS_FILE)
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(OfflineBaselinesConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/offline_baselines")
+    metrics = train(run.config, run)
+    config = run.config
+    last = metrics.iloc[-1]
+    print(f"{LABELS[config.algo]} on {config.task}: return {last['eval/return_mean']:.1f} after "
+          f"{int(last['step'])} updates, best during training {last['eval/return_best']:.1f} "
+          f"(mean of {config.eval_episodes} episodes; {last['time/update_s'] * 1e3:.2f} ms per "
+          f"update); outputs in {run.out}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

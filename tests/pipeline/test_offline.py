@@ -1,0 +1,61 @@
+"""The offline loop's update: the sum of the loss terms, delayed optimisers, the target hook;
+the loop's rows, best return and checkpoints."""
+
+import math
+
+import pandas as pd
+import torch
+from tensordict import TensorDict
+
+from pipeline.config import Run
+from pipeline.offline import gradient_step, train_offline
+
+
+class TwoTermLoss(torch.nn.Module):
+    """``loss_a = a^2``, ``loss_b = (b - 1)^2`` and a diagnostic that is not a loss."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.a = torch.nn.Parameter(torch.tensor(2.0))
+        self.b = torch.nn.Parameter(torch.tensor(3.0))
+
+    def forward(self, batch: TensorDict) -> TensorDict:
+        return TensorDict({"loss_a": self.a ** 2, "loss_b": (self.b - 1) ** 2,
+                           "diagnostic": 100 * self.a * self.b * batch["x"]}, [])
+
+
+def test_gradient_step_sums_the_losses_and_delays_the_second_optimiser():
+    loss = TwoTermLoss()
+    sgd_a = torch.optim.SGD([loss.a], lr=0.25)
+    sgd_b = torch.optim.SGD([loss.b], lr=0.25)
+    hook_calls = []
+    update = gradient_step(loss, lambda: TensorDict({"x": torch.tensor(1.0)}, []),
+                           [(sgd_a, 1), (sgd_b, 2)], log_keys=("loss_a", "diagnostic"),
+                           after_step=lambda: hook_calls.append(1))
+    logged = update(0)  # both step: a = 2 - 0.25 * 4 = 1, b = 3 - 0.25 * 4 = 2
+    assert logged == {"loss_a": 4.0, "diagnostic": 600.0}
+    assert (loss.a.item(), loss.b.item()) == (1.0, 2.0)
+    update(1)  # only a steps (b's every = 2): a = 1 - 0.25 * 2 = 0.5; b's stale gradient unused
+    assert (loss.a.item(), loss.b.item()) == (0.5, 2.0)
+    update(2)  # both: a = 0.5 - 0.25, b = 2 - 0.25 * 2 (its gradient zeroed, not accumulated)
+    assert (loss.a.item(), loss.b.item()) == (0.25, 1.5)
+    assert len(hook_calls) == 3
+
+
+def test_train_offline_logs_each_evaluation_and_the_best_so_far(tmp_path):
+    returns = iter([torch.tensor([1.0, 3.0]), torch.tensor([0.0, 0.0]), torch.tensor([5.0, 7.0])])
+    steps = []
+    train_offline(lambda index: steps.append(index) or {"index": float(index)},
+                  objects={}, updates=6, eval_every=2, evaluate=lambda: next(returns),
+                  out=tmp_path, run=Run(config=None, preset="smoke", out=tmp_path, resume=False,
+                                          overwrite=False, progress=False),
+                  desc="test")
+    metrics = pd.read_csv(tmp_path / "metrics.csv")
+    assert steps == list(range(6))
+    assert list(metrics["step"]) == [2, 4, 6]
+    assert list(metrics["train/index"]) == [1.0, 3.0, 5.0]
+    assert list(metrics["eval/return_mean"]) == [2.0, 0.0, 6.0]
+    assert list(metrics["eval/return_min"]) == [1.0, 0.0, 5.0]
+    assert list(metrics["eval/return_best"]) == [2.0, 2.0, 6.0]
+    assert all(math.isfinite(v) and v >= 0 for v in metrics["time/update_s"])
+    assert (tmp_path / "checkpoint.pt").exists()

@@ -1,0 +1,68 @@
+import pytest
+import torch
+
+from pipeline import offline
+from pipeline.cartpole import cartpole_random_agent
+from pipeline.datasets import demonstration_subset, mountaincar_human_demos
+from recipes import offline_baselines
+from recipes.offline_baselines import OfflineBaselinesConfig, build_loss, load_data
+from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
+
+SMOKE = ["--preset", "smoke", "--no-progress"]
+
+
+def test_baselines_train_on_the_nopg_recipes_data():
+    cartpole = load_data(OfflineBaselinesConfig(dataset_size=300, seed=3))
+    assert (cartpole == cartpole_random_agent(300, seed=3)).all()
+    mountaincar = load_data(OfflineBaselinesConfig(task="mountaincar", demonstrations=2, seed=4))
+    assert (mountaincar == mountaincar_human_demos(demonstration_subset(2, 4))).all()
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
+def test_the_policy_is_nopgs_and_acts_in_bounds(algo):
+    loss, greedy = build_loss(OfflineBaselinesConfig(algo=algo))
+    widths = [p.shape for p in loss.actor_network_params.values(True, True)]
+    outputs = 2 if algo == "iql" else 1  # IQL's Gaussian head adds sigmoid(g(s))
+    assert widths == [torch.Size([50, 5]), torch.Size([50]), torch.Size([outputs, 50]),
+                      torch.Size([outputs])]
+    states = cartpole_random_agent(200, seed=0).select("observation")
+    actions = greedy(states)["action"]
+    assert actions.shape == (200, 1) and bool((actions.abs() <= 1).all())
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
+def test_same_seed_gives_the_same_metrics(algo, tmp_path):
+    argv = [*SMOKE, "--algo", algo, "--seed", "1"]
+    first = offline_baselines.main([*argv, "--out", str(tmp_path / "a")])
+    second = offline_baselines.main([*argv, "--out", str(tmp_path / "b")])
+    assert_same_metrics(first, second)
+    assert {"eval/return_mean", "eval/return_best", "train/loss_actor"} <= set(first.columns)
+    assert (first["eval/return_best"] >= first["eval/return_mean"]).all()
+
+
+def test_crash_and_resume_give_the_uninterrupted_metrics(tmp_path, monkeypatch):
+    """TD3+BC with an odd evaluation interval: the delayed actor keeps its phase on resume."""
+    logged = assert_crash_and_resume_match(
+        offline_baselines, [*SMOKE, "--algo", "td3bc", "--updates", "45", "--eval-every", "15"],
+        tmp_path, monkeypatch, kill_at_save=2, saver=offline)
+    assert logged == [15, 30]
+
+
+def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
+    metrics = offline_baselines.main([*SMOKE, "--task", "mountaincar", "--algo", "iql",
+                                      "--eval-episodes", "1", "--out", str(tmp_path)])
+    assert list(metrics["step"]) == [20, 40]
+    assert bool((metrics["eval/return_mean"] <= 100).all())
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--updates", "30", "--eval-every", "20"], "multiple of eval_every"),
+    (["--iql-expectile", "1.0"], "iql_expectile must be in (0, 1)"),
+    (["--demonstrations", "11"], "demonstrations must be in 1-10"),
+])
+def test_impossible_configs_exit_before_any_work(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        offline_baselines.main([*SMOKE, *argv, "--out", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
