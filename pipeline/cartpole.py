@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from pipeline.datasets import validate_dataset
+from pipeline.envs import make_env
 
 ENV_NAME = "dmc:cartpole/balance"
 EPISODE_STEPS = 1000  # dm_control's time limit of the task (10 s at 0.01 s per step)
@@ -88,6 +89,16 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
             "done": torch.as_tensor(done).unsqueeze(-1),
         },
     }, batch_size=[n]))
+
+
+def reset_observations(count: int, seed: int) -> torch.Tensor:
+    """``[count, 5]`` observations of the task's own (near-upright) reset, ``make_env``'s
+    environment seeded with ``seed`` (the initial-state distribution mu_0 of NOPG)."""
+    env = make_env(ENV_NAME)
+    env.set_seed(seed)
+    states = torch.stack([env.reset()["observation"] for _ in range(count)])
+    env.close()
+    return states
 
 
 def _flat(observation: dict[str, np.ndarray]) -> np.ndarray:

@@ -13,15 +13,22 @@ pendulum policy (a 3-50-1 ReLU MLP, tanh output scaled by 2, deterministic: NOPG
 3. reports the peak resident memory (``ru_maxrss``) after the preparation and after the
    updates, absolute and as the increase over the idle worker (imports and actor only).
 
+Tasks: ``pendulum`` (the datasets below, the 3-50-1 policy with torques in [-2, 2]) or
+``cartpole`` (``pipeline.cartpole``'s random-agent data of ``dmc:cartpole/balance``, the 5-50-1
+policy of ``recipes.nopg_cartpole`` with forces in [-1, 1]; the ``cartpole`` preset takes that
+recipe's settings at n = 10^4 and 10^5). With ``train_updates`` > 0 (cart-pole only) the
+worker then trains on to that many updates in all and reports the greedy 1000-step return
+reached (``eval_episodes`` episodes from the reset states of the same seed as the recipe).
+
 Initial states: the bottom state (theta = pi, at rest; the swing-up task), or
 ``num_initial_states`` observations drawn from the dataset. On the random-agent datasets the
 bottom state gives an initial-state weight vector eps_0 with a handful of non-zeros, and
 BiCGSTAB (shadow residual = the initial residual) breaks down on ``Lambda^T mu = eps_0`` in
 its first iterations, so the ``paper`` preset draws the initial states from the data.
 
-Datasets: n = 2 k^2 is the k x k uniform grid of the thesis (two torques; 450 = 15 x 15 x 2),
-any other n the random-agent dataset; ``--dataset`` forces one. They are generated once into
-``OUT/datasets/`` and shared by both backends.
+Pendulum datasets: n = 2 k^2 is the k x k uniform grid of the thesis (two torques;
+450 = 15 x 15 x 2), any other n the random-agent dataset; ``--dataset`` forces one. Datasets are
+generated once into ``OUT/datasets/`` and shared by both backends.
 
 Outputs in ``--out``: ``bench.csv`` (one row per setting, every figure), ``metrics.csv`` (step
 = setting index; ``n``, ``backend`` (0 dense, 1 sparse) and ``dense/...`` or ``sparse/...``
@@ -31,7 +38,8 @@ the machine's load: every row records the load average, and ``torch_threads`` (0
 default) is reported as used.
 
 Run ``python -m recipes.bench_nopg --help`` for every option; ``--preset smoke`` takes seconds,
-``default`` a few minutes, ``paper`` adds the sparse backend at n = 10^4 and 10^5.
+``default`` a few minutes, ``paper`` adds the sparse backend at n = 10^4 and 10^5, ``cartpole``
+(about 15 minutes) the cart-pole rows.
 """
 
 from __future__ import annotations
@@ -72,11 +80,16 @@ UPDATE_TARGETS_S = {800: 0.01, 3200: 0.05, 100_000: 2.0}
 RSS_TARGETS_MIB = {100_000: 4096.0}
 #: The thesis' swing-up starts at the bottom: theta = pi, theta_dot = 0 as (cos, sin, theta_dot).
 INITIAL_STATE = (-1.0, 0.0, 0.0)
+#: Observation size and action bound of each task's policy.
+TASK_POLICIES = {"pendulum": (3, 2.0), "cartpole": (5, 1.0)}
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass(frozen=True)
 class BenchNOPGConfig(RecipeConfig):
+    task: Literal["pendulum", "cartpole"] = param(
+        "pendulum", "Datasets, policy and initial states of the pendulum swing-up or of "
+                    "cart-pole balance.")
     backends: tuple[str, ...] = param(("dense", "sparse"), "Backends to run: dense, sparse.")
     dense_sizes: tuple[int, ...] = param((200, 450, 800, 1800, 3200),
                                          "Dataset sizes n for the dense backend.")
@@ -84,9 +97,10 @@ class BenchNOPGConfig(RecipeConfig):
                                           "Dataset sizes n for the sparse backend.")
     dataset: Literal["auto", "grid", "random"] = param(
         "auto", "auto: the uniform grid where n = 2 k^2, else the random agent.")
-    initial_states: Literal["bottom", "dataset"] = param(
-        "bottom", "mu_0: the bottom state (swing-up), or num_initial_states observations drawn "
-                  "from the dataset.")
+    initial_states: Literal["bottom", "reset", "dataset"] = param(
+        "bottom", "mu_0: the bottom state (pendulum swing-up), num_initial_states cart-pole "
+                  "reset states (reset), or num_initial_states observations drawn from the "
+                  "dataset.")
     num_initial_states: int = param(100, "Initial states drawn with initial_states=dataset.")
     num_neighbours: int = param(50, "Neighbours per query of the sparse backend (k).")
     gamma: float = param(0.97, "Discount factor.")
@@ -96,7 +110,7 @@ class BenchNOPGConfig(RecipeConfig):
                                            "None: NOPGLoss's default.")
     solver_max_iter: int | None = param(None, "BiCGSTAB iteration limit (sparse backend); "
                                               "None: NOPGLoss's default.")
-    hidden: int = param(50, "Hidden units of the policy (3-hidden-1 ReLU MLP).")
+    hidden: int = param(50, "Hidden units of the policy (one hidden ReLU layer).")
     lr: float = param(1e-2, "Adam learning rate of the policy.")
     warmup: int = param(3, "Untimed policy updates before the timed ones.")
     repeats: int = param(20, "Timed policy updates (at most).")
@@ -106,6 +120,9 @@ class BenchNOPGConfig(RecipeConfig):
     torch_threads: int = param(0, "torch.set_num_threads in the workers; 0 keeps torch's "
                                   "default.")
     worker_timeout_s: float = param(3600.0, "A worker running longer fails its setting.")
+    train_updates: int = param(0, "Cart-pole: updates in all after which the greedy return is "
+                                  "evaluated (0: no training past the timed updates).")
+    eval_episodes: int = param(5, "Cart-pole: greedy 1000-step episodes of that evaluation.")
     profile: bool = param(False, "Profile one extra update per setting (cProfile and "
                                  "torch.profiler) into OUT/profiles/.")
 
@@ -136,6 +153,17 @@ class BenchNOPGConfig(RecipeConfig):
         require(self.solver_max_iter is None or self.solver_max_iter >= 1,
                 "solver_max_iter must be >= 1")
         require(self.torch_threads >= 0, "torch_threads must be >= 0")
+        if self.task == "pendulum":
+            require(self.initial_states != "reset", "initial_states=reset is cart-pole's; the "
+                    "pendulum starts at the bottom (bottom) or from the data (dataset)")
+            require(self.train_updates == 0, "train_updates (return reached) needs task=cartpole")
+        else:
+            require(self.initial_states != "bottom", "initial_states=bottom is the pendulum's; "
+                    "cart-pole takes reset or dataset")
+            require(self.dataset != "grid", "dataset=grid is the pendulum's grid")
+        require(self.train_updates == 0 or self.train_updates >= self.warmup + self.repeats,
+                f"train_updates ({self.train_updates}) must be 0 or >= warmup + repeats")
+        require(self.eval_episodes >= 1, "eval_episodes must be >= 1")
 
 
 PRESETS: dict[str, dict] = {
@@ -146,6 +174,11 @@ PRESETS: dict[str, dict] = {
     # bottom state, BiCGSTAB breaks down on the adjoint system (see the module docstring).
     "paper": dict(sparse_sizes=(200, 450, 800, 1800, 3200, 10_000, 100_000),
                   initial_states="dataset", repeats=30, time_budget_s=120.0),
+    # recipes.nopg_cartpole's settings; the return after 500 updates (2000 in the recipe).
+    "cartpole": dict(task="cartpole", backends=("sparse",), dense_sizes=(),
+                     sparse_sizes=(10_000, 100_000), initial_states="reset",
+                     num_initial_states=15, gamma=0.99, state_factor=4.0, action_factor=20.0,
+                     repeats=30, time_budget_s=120.0, train_updates=500),
 }
 
 
@@ -175,6 +208,8 @@ def _grid_side(n: int) -> int | None:
 
 
 def dataset_source(config: BenchNOPGConfig, n: int) -> str:
+    if config.task == "cartpole":
+        return "cartpole"
     if config.dataset == "auto":
         return "grid" if _grid_side(n) is not None else "random"
     return config.dataset
@@ -182,12 +217,15 @@ def dataset_source(config: BenchNOPGConfig, n: int) -> str:
 
 def dataset_path(out: Path, config: BenchNOPGConfig, n: int) -> Path:
     """The cached dataset of size n (generated on first use, shared by both backends)."""
+    from pipeline.cartpole import cartpole_random_agent
     from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid, save_dataset
 
     source = dataset_source(config, n)
     path = out / "datasets" / f"{source}_n{n}_seed{config.seed}"
     if not path.is_dir():
-        if source == "grid":
+        if source == "cartpole":
+            data = cartpole_random_agent(n, seed=config.seed)
+        elif source == "grid":
             side = _grid_side(n)
             data = pendulum_uniform_grid(side, side)
         else:
@@ -202,7 +240,8 @@ def dataset_path(out: Path, config: BenchNOPGConfig, n: int) -> Path:
 def worker_spec(config: BenchNOPGConfig, setting: Setting, data: Path,
                 profile_dir: Path | None) -> dict[str, Any]:
     """What a worker needs (JSON-ready)."""
-    return {"backend": setting.backend, "n": setting.n, "dataset": str(data),
+    return {"task": config.task, "backend": setting.backend, "n": setting.n,
+            "dataset": str(data),
             "seed": config.seed, "initial_states": config.initial_states,
             "num_initial_states": config.num_initial_states, "gamma": config.gamma,
             "state_factor": config.state_factor,
@@ -211,6 +250,7 @@ def worker_spec(config: BenchNOPGConfig, setting: Setting, data: Path,
             "hidden": config.hidden, "lr": config.lr, "warmup": config.warmup,
             "repeats": config.repeats, "min_repeats": config.min_repeats,
             "time_budget_s": config.time_budget_s, "torch_threads": config.torch_threads,
+            "train_updates": config.train_updates, "eval_episodes": config.eval_episodes,
             "profile_dir": None if profile_dir is None else str(profile_dir)}
 
 
@@ -236,7 +276,9 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     if spec["torch_threads"] > 0:
         torch.set_num_threads(spec["torch_threads"])
     torch.manual_seed(spec["seed"])
-    actor, _ = nopg_actor(3, 1, hidden=spec["hidden"], max_action=2.0, stochastic=False)
+    obs_dim, max_action = TASK_POLICIES[spec["task"]]
+    actor, _ = nopg_actor(obs_dim, 1, hidden=spec["hidden"], max_action=max_action,
+                          stochastic=False)
     optimizer = torch.optim.Adam(actor.parameters(), lr=spec["lr"])
     rss_idle = peak_rss_mib()
 
@@ -292,6 +334,7 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
         _profile_one_update(update, Path(spec["profile_dir"]),
                             f"{spec['backend']}_n{spec['n']}")
 
+    reached = return_reached(spec, update, actor, spec["warmup"] + len(forward_s))
     update_s = [f + b for f, b in zip(forward_s, backward_s, strict=True)]
     q25, _, q75 = statistics.quantiles(update_s, n=4, method="inclusive")
     return {
@@ -316,7 +359,25 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
         "peak_rss_prepare_mib": rss_prepare,
         "peak_rss_mib": rss_peak,
         "peak_rss_increase_mib": rss_peak - rss_idle,
+        **reached,
     }
+
+
+def return_reached(spec: dict[str, Any], update, actor, done: int) -> dict[str, float]:
+    """Train on from ``done`` to ``spec["train_updates"]`` updates, then the greedy return on
+    ``dmc:cartpole/balance`` (NaN without ``train_updates``)."""
+    if not spec["train_updates"]:
+        return {"train_updates": 0, "return_mean": math.nan, "return_min": math.nan}
+    from pipeline.cartpole import ENV_NAME, EPISODE_STEPS
+    from pipeline.envs import make_env
+    from pipeline.evaluation import evaluate_policy
+
+    for _ in range(max(0, spec["train_updates"] - done)):
+        update()
+    returns = evaluate_policy(make_env(ENV_NAME), actor, episodes=spec["eval_episodes"],
+                              max_steps=EPISODE_STEPS, seed=spec["seed"])
+    return {"train_updates": max(done, spec["train_updates"]),
+            "return_mean": returns.mean().item(), "return_min": returns.min().item()}
 
 
 def code_version(nopg_module) -> str:
@@ -332,9 +393,14 @@ def code_version(nopg_module) -> str:
 
 
 def initial_states_of(spec: dict[str, Any], data) -> torch.Tensor:
-    """``[n0, 3]``: the bottom state, or observations of the dataset drawn without replacement."""
+    """``[n0, obs_dim]``: the pendulum's bottom state, cart-pole reset states, or observations
+    of the dataset drawn without replacement."""
     if spec["initial_states"] == "bottom":
         return torch.tensor([INITIAL_STATE])
+    if spec["initial_states"] == "reset":
+        from pipeline.cartpole import reset_observations
+
+        return reset_observations(spec["num_initial_states"], spec["seed"])
     generator = torch.Generator().manual_seed(spec["seed"])
     observations = data["observation"]
     chosen = torch.randperm(observations.shape[0], generator=generator)
@@ -379,7 +445,8 @@ def run_setting(config: BenchNOPGConfig, setting: Setting, out: Path) -> dict[st
     result_path.unlink(missing_ok=True)
     profile_dir = out / "profiles" if config.profile else None
     write_text_atomic(spec_path, json.dumps(worker_spec(config, setting, data, profile_dir)))
-    row: dict[str, Any] = {"setting": setting.index, "backend": setting.backend, "n": setting.n,
+    row: dict[str, Any] = {"setting": setting.index, "task": config.task,
+                           "backend": setting.backend, "n": setting.n,
                            "dataset": dataset_source(config, setting.n),
                            "num_neighbours": (config.num_neighbours
                                               if setting.backend == "sparse" else math.nan),
@@ -418,7 +485,8 @@ def _targets(row: dict[str, Any]) -> dict[str, float]:
 
 METRIC_FIELDS = ("prepare_s", "update_median_s", "update_iqr_s", "forward_median_s",
                  "backward_median_s", "update_cpu_median_s", "peak_rss_mib",
-                 "peak_rss_increase_mib", "bicgstab_iters_q", "bicgstab_iters_mu")
+                 "peak_rss_increase_mib", "bicgstab_iters_q", "bicgstab_iters_mu",
+                 "return_mean")
 
 
 def metrics_row(row: dict[str, Any], elapsed_s: float) -> dict[str, float]:
@@ -462,7 +530,8 @@ def plot_bench(bench: pd.DataFrame, out_png: Path) -> Path:
     ax.set_yscale("log")
     ax.set_xlabel("dataset size n (transitions)")
     ax.set_ylabel("time per policy update (s), median and IQR")
-    ax.set_title(f"NOPG-D policy update (forward, backward, Adam), "
+    ax.set_title(f"NOPG-D policy update ({ok['task'].iloc[0] if len(ok) else '?'}: "
+                 "forward, backward, Adam), "
                  f"{int(ok['torch_threads'].iloc[0]) if len(ok) else '?'} torch threads")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
@@ -473,7 +542,7 @@ def plot_bench(bench: pd.DataFrame, out_png: Path) -> Path:
 def format_table(bench: pd.DataFrame) -> str:
     lines = [f"{'backend':>7} {'n':>7} {'prep s':>8} {'update s':>9} {'IQR s':>8} "
              f"{'fwd s':>8} {'bwd s':>8} {'cpu s':>8} {'iters q/mu':>10} {'peak MiB':>9} "
-             f"{'+MiB':>8} {'target':>7}"]
+             f"{'+MiB':>8} {'target':>7} {'return':>7}"]
     for row in bench.to_dict("records"):
         if not row["ok"]:
             lines.append(f"{row['backend']:>7} {row['n']:>7} FAILED: {row['error'][-200:]}")
@@ -489,8 +558,14 @@ def format_table(bench: pd.DataFrame) -> str:
             f"{row['update_median_s']:9.4f} {row['update_iqr_s']:8.4f} "
             f"{row['forward_median_s']:8.4f} {row['backward_median_s']:8.4f} "
             f"{row['update_cpu_median_s']:8.4f} {iters:>10} "
-            f"{row['peak_rss_mib']:9.1f} {row['peak_rss_increase_mib']:8.1f} {target:>7}")
+            f"{row['peak_rss_mib']:9.1f} {row['peak_rss_increase_mib']:8.1f} {target:>7} "
+            f"{_return_text(row):>7}")
     return "\n".join(lines)
+
+
+def _return_text(row: dict[str, Any]) -> str:
+    value = row.get("return_mean", math.nan)
+    return "-" if math.isnan(value) else f"{value:.1f}"
 
 
 def bench(config: BenchNOPGConfig, run: Run) -> pd.DataFrame:

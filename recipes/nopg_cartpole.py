@@ -31,7 +31,12 @@ import torch
 
 from modules.nopg import NOPGLoss
 from modules.policies import nopg_actor
-from pipeline.cartpole import ENV_NAME, EPISODE_STEPS, cartpole_random_agent
+from pipeline.cartpole import (
+    ENV_NAME,
+    EPISODE_STEPS,
+    cartpole_random_agent,
+    reset_observations,
+)
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
@@ -86,15 +91,6 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def reset_states(count: int, seed: int) -> torch.Tensor:
-    """``[count, 5]`` observations of the task's own (near-upright) reset."""
-    env = make_env(ENV_NAME)
-    env.set_seed(seed)
-    states = torch.stack([env.reset()["observation"] for _ in range(count)])
-    env.close()
-    return states
-
-
 def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
     """Optimise the policy on the dataset, evaluate, log and checkpoint; return the metrics."""
     out = prepare_run_dir(run, RECIPE)
@@ -104,7 +100,7 @@ def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
     actor, greedy = nopg_actor(5, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.policy == "stochastic")
     loss = NOPGLoss(actor, gamma=config.gamma,
-                    initial_states=reset_states(config.initial_states, config.seed),
+                    initial_states=reset_observations(config.initial_states, config.seed),
                     state_factor=config.state_factor, action_factor=config.action_factor,
                     backend=config.backend, num_neighbours=config.num_neighbours,
                     policy_samples=config.policy_samples, seed=config.seed)

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from pipeline.cartpole import ENV_NAME, cartpole_random_agent, pole_angle
+from pipeline.cartpole import ENV_NAME, cartpole_random_agent, pole_angle, reset_observations
 from pipeline.envs import make_env
 
 
@@ -42,3 +42,13 @@ def test_observations_are_laid_out_as_the_evaluation_env_lays_them_out():
     assert observation.shape == (5,)
     assert observation[1].item() == pytest.approx(1.0, abs=1e-3)  # cos of the pole angle
     assert abs(pole_angle(observation.numpy())) < math.radians(3.0)
+
+
+def test_reset_observations_are_the_tasks_near_upright_starts():
+    states = reset_observations(50, seed=0)
+    assert states.shape == (50, 5)
+    angles = torch.atan2(states[:, 2], states[:, 1])
+    # dm_control's balance reset: cart in U(-0.1, 0.1), pole in U(-0.034, 0.034) rad
+    assert bool((states[:, 0].abs() <= 0.1).all()) and bool((angles.abs() <= 0.034).all())
+    assert torch.equal(states, reset_observations(50, seed=0))
+    assert not torch.equal(states, reset_observations(50, seed=1))

@@ -124,3 +124,27 @@ def test_dataset_sources_and_config_checks():
         bench_nopg.BenchNOPGConfig(backends=("cholesky",))
     with pytest.raises(ConfigError, match="min_repeats"):
         bench_nopg.BenchNOPGConfig(min_repeats=1)
+
+
+def test_cartpole_worker_times_updates_and_reports_the_return_reached(tmp_path):
+    config = apply_preset(bench_nopg.BenchNOPGConfig, bench_nopg.PRESETS, "cartpole",
+                          sparse_sizes=(300,), warmup=1, repeats=2, min_repeats=2,
+                          train_updates=5, eval_episodes=1, num_initial_states=3)
+    data = bench_nopg.dataset_path(tmp_path, config, 300)
+    assert data.name == "cartpole_n300_seed0"
+    spec = bench_nopg.worker_spec(config, bench_nopg.Setting(0, "sparse", 300), data, None)
+    result = bench_nopg.run_worker(spec)
+    assert result["repeats_done"] == 2 and result["train_updates"] == 5
+    assert 0 < result["return_min"] <= result["return_mean"] <= 1000
+    assert result["update_median_s"] > 0 and result["param_change"] > 0
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (dict(task="pendulum", initial_states="reset"), "initial_states=reset is cart-pole's"),
+    (dict(task="cartpole", initial_states="bottom"), "initial_states=bottom is the pendulum's"),
+    (dict(task="pendulum", train_updates=100), "train_updates (return reached) needs"),
+    (dict(task="cartpole", initial_states="reset", train_updates=3), "must be 0 or >= warmup"),
+])
+def test_task_settings_that_do_not_fit_are_refused(overrides, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        bench_nopg.BenchNOPGConfig(**overrides)
