@@ -1,0 +1,200 @@
+"""One figure across methods: a metric against a config field (dataset size, demonstrations).
+
+Reads the runs that sweeps wrote (``OUT/<variant>/seed_<s>/`` with ``metrics.csv`` and
+``config.json``), takes each run's metric at a given step (its last row by default) and
+summarises the seeds per value of ``field`` (read from each run's resolved config): median,
+quartiles, mean, and every seed's value. Online learners can be drawn on the same axes as
+curves of the metric against their own step (environment steps), so "n transitions of
+offline data" and "n transitions of interaction" line up.
+
+A method is ``LABEL=DIR[:KEY=VALUE,...][@STEP]``: the runs under ``DIR`` whose config has
+those values, at ``STEP``; the same label given twice pools the runs of both sweeps. CLI::
+
+    python -m pipeline.compare --field dataset_size --metric eval/return_mean \\
+        --method "NOPG-D=runs/nopg_sizes" --method "TD3+BC=runs/baselines:algo=td3bc@5000" \\
+        --curve "TD3 (online)=runs/online:algo=td3" --out results/cartpole_sizes
+
+writes ``OUT.csv`` (one row per method and value) and ``OUT.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from pipeline.logging import STEP, read_metrics
+
+TABLE_COLUMNS = ["method", "value", "n", "median", "q25", "q75", "mean", "seeds", "values"]
+_SPEC = re.compile(r"^(?P<label>[^=]+)=(?P<dir>[^:@]+)(?::(?P<filter>[^@]*))?(?:@(?P<step>\d+))?$")
+
+
+@dataclass(frozen=True)
+class Source:
+    """Runs under ``directory`` whose config matches ``where``, read at ``step`` (None: last)."""
+
+    label: str
+    directory: Path
+    where: dict[str, str] = field(default_factory=dict)
+    step: int | None = None
+
+
+def parse_source(spec: str) -> Source:
+    """``LABEL=DIR[:KEY=VALUE,...][@STEP]`` as a :class:`Source`.
+
+    Raises:
+        ValueError: for a spec of another shape.
+    """
+    match = _SPEC.match(spec)
+    if match is None:
+        raise ValueError(f"expected LABEL=DIR[:KEY=VALUE,...][@STEP], got {spec!r}")
+    where = {}
+    for pair in filter(None, (match["filter"] or "").split(",")):
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"filter {pair!r} of {spec!r} is not KEY=VALUE")
+        where[key] = value
+    step = None if match["step"] is None else int(match["step"])
+    return Source(match["label"].strip(), Path(match["dir"]), where, step)
+
+
+def runs_of(source: Source) -> list[tuple[dict, pd.DataFrame]]:
+    """``(config, metrics)`` of each run of ``source`` (sorted by path).
+
+    Raises:
+        FileNotFoundError: if no run under the directory matches.
+    """
+    runs = []
+    for config_path in sorted(source.directory.glob("*/seed_*/config.json")):
+        config = json.loads(config_path.read_text())["config"]
+        metrics_path = config_path.with_name("metrics.csv")
+        if not metrics_path.is_file():
+            continue
+        if all(str(config.get(key)) == value for key, value in source.where.items()):
+            runs.append((config, read_metrics(metrics_path)))
+    if not runs:
+        raise FileNotFoundError(f"no finished run under {source.directory} matches "
+                                f"{source.where or 'any config'}")
+    return runs
+
+
+def value_at(metrics: pd.DataFrame, metric: str, step: int | None) -> float:
+    """``metric`` at ``step`` (the last row when None).
+
+    Raises:
+        KeyError: if the run has no such column or never logged that step.
+    """
+    if metric not in metrics:
+        raise KeyError(f"no column {metric!r}; the runs log {sorted(metrics.columns)}")
+    rows = metrics if step is None else metrics[metrics[STEP] == step]
+    if rows.empty:
+        raise KeyError(f"no row at step {step}; logged steps {metrics[STEP].tolist()}")
+    return float(rows[metric].iloc[-1])
+
+
+def summarise(sources: Sequence[Source], field_name: str, metric: str) -> pd.DataFrame:
+    """One row per (method, value of ``field_name``): the seeds' values of ``metric``."""
+    values: dict[tuple[str, float], dict[int, float]] = {}
+    for source in sources:
+        for config, metrics in runs_of(source):
+            key = (source.label, float(config[field_name]))
+            values.setdefault(key, {})[int(config["seed"])] = value_at(metrics, metric,
+                                                                       source.step)
+    order = {}
+    for source in sources:
+        order.setdefault(source.label, len(order))
+    rows = []
+    for (label, value), by_seed in sorted(values.items(), key=lambda kv: (order[kv[0][0]],
+                                                                          kv[0][1])):
+        seeds = sorted(by_seed)
+        sample = np.array([by_seed[s] for s in seeds])
+        rows.append({"method": label, "value": value, "n": len(sample),
+                     "median": float(np.median(sample)),
+                     "q25": float(np.quantile(sample, 0.25)),
+                     "q75": float(np.quantile(sample, 0.75)), "mean": float(sample.mean()),
+                     "seeds": ";".join(map(str, seeds)),
+                     "values": ";".join(f"{v:.6g}" for v in sample)})
+    return pd.DataFrame(rows, columns=TABLE_COLUMNS)
+
+
+def curves(sources: Sequence[Source], metric: str) -> dict[str, pd.DataFrame]:
+    """Per label: the median and quartiles of ``metric`` over seeds at each step."""
+    result = {}
+    for source in sources:
+        series = [metrics.set_index(STEP)[metric] for _, metrics in runs_of(source)]
+        frame = pd.concat(series, axis=1)
+        result[source.label] = pd.DataFrame({"median": frame.median(axis=1),
+                                             "q25": frame.quantile(0.25, axis=1),
+                                             "q75": frame.quantile(0.75, axis=1),
+                                             "n": frame.count(axis=1)})
+    return result
+
+
+def plot(table: pd.DataFrame, online: dict[str, pd.DataFrame], out_png: Path, *,
+         field_name: str, metric: str, title: str, reference: dict[str, float]) -> Path:
+    """Medians (interquartile bars) against the field, online curves, reference lines."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 5), layout="constrained")
+    ax = fig.add_subplot()
+    for label, part in table.groupby("method", sort=False):
+        ax.errorbar(part["value"], part["median"],
+                    yerr=[part["median"] - part["q25"], part["q75"] - part["median"]],
+                    marker="o", capsize=3, label=f"{label} (n = {int(part['n'].min())}-"
+                                                 f"{int(part['n'].max())} seeds)")
+    for label, curve in online.items():
+        ax.plot(curve.index, curve["median"], linestyle="--",
+                label=f"{label} vs environment steps ({int(curve['n'].max())} seeds)")
+        ax.fill_between(curve.index, curve["q25"], curve["q75"], alpha=0.15)
+    for label, value in reference.items():
+        ax.axhline(value, color="grey", linestyle=":", linewidth=1)
+        ax.annotate(label, (1, value), xycoords=("axes fraction", "data"), ha="right",
+                    va="bottom", fontsize=8, color="grey")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"{field_name} (offline) / environment steps (online)" if online
+                  else field_name)
+    ax.set_ylabel(f"{metric}: median over seeds, interquartile range")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.savefig(out_png, dpi=120)
+    return out_png
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--field", required=True, help="Config field on the x axis.")
+    parser.add_argument("--metric", default="eval/return_mean", help="Metric on the y axis.")
+    parser.add_argument("--method", action="append", default=[], required=True,
+                        help="LABEL=DIR[:KEY=VALUE,...][@STEP] (repeatable).")
+    parser.add_argument("--curve", action="append", default=[],
+                        help="LABEL=DIR[:KEY=VALUE,...]: an online learner's curve.")
+    parser.add_argument("--reference", action="append", default=[],
+                        help="LABEL=VALUE: a horizontal reference line.")
+    parser.add_argument("--title", default="", help="Figure title.")
+    parser.add_argument("--out", required=True, type=Path, help="Writes OUT.csv and OUT.png.")
+    args = parser.parse_args(argv)
+    try:
+        table = summarise([parse_source(s) for s in args.method], args.field, args.metric)
+        online = curves([parse_source(s) for s in args.curve], args.metric)
+        reference = {label: float(value) for label, _, value in
+                     (r.rpartition("=") for r in args.reference)}
+    except (ValueError, KeyError, FileNotFoundError) as err:
+        parser.error(str(err))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    table.to_csv(args.out.with_suffix(".csv"), index=False)
+    plot(table, online, args.out.with_suffix(".png"), field_name=args.field, metric=args.metric,
+         title=args.title, reference=reference)
+    print(table.to_string(index=False))
+    return table
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,82 @@
+"""pipeline/compare.py: method specs, the per-value summary over seeds, curves and the CLI."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from pipeline import compare
+from pipeline.compare import Source, parse_source, summarise
+
+
+def write_run(root, variant, seed, config, rows):
+    folder = root / variant / f"seed_{seed}"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"config": {**config, "seed": seed}}))
+    pd.DataFrame(rows).to_csv(folder / "metrics.csv", index=False)
+
+
+@pytest.fixture
+def sweep(tmp_path):
+    """Two algorithms x two sizes x three seeds; return = size / 10 + 100 * algo index + seed,
+    logged at steps 10 and 20 (the value at step 10 is 1 less)."""
+    for algo_index, algo in enumerate(["a", "b"]):
+        for size in (100, 1000):
+            for seed in range(3):
+                value = size / 10 + 100 * algo_index + seed
+                write_run(tmp_path, f"algo={algo},dataset_size={size}", seed,
+                          {"algo": algo, "dataset_size": size},
+                          {"step": [10, 20], "eval/return_mean": [value - 1, value]})
+    return tmp_path
+
+
+def test_parse_source_reads_label_directory_filter_and_step():
+    assert parse_source("TD3+BC=runs/x:algo=td3bc,updates=5000@5000") == Source(
+        "TD3+BC", compare.Path("runs/x"), {"algo": "td3bc", "updates": "5000"}, 5000)
+    assert parse_source("NOPG-D=runs/y") == Source("NOPG-D", compare.Path("runs/y"), {}, None)
+    with pytest.raises(ValueError, match="LABEL=DIR"):
+        parse_source("no label")
+    with pytest.raises(ValueError, match="not KEY=VALUE"):
+        parse_source("x=runs/y:algo")
+
+
+def test_summarise_gives_median_quartiles_per_value_in_method_order(sweep):
+    table = summarise([Source("B", sweep, {"algo": "b"}), Source("A", sweep, {"algo": "a"}, 10)],
+                      "dataset_size", "eval/return_mean")
+    assert list(table["method"]) == ["B", "B", "A", "A"]
+    assert list(table["value"]) == [100.0, 1000.0, 100.0, 1000.0]
+    # B at its last step: seeds give 110, 111, 112 (size 100) and 200, 201, 202 (size 1000)
+    assert list(table["median"]) == [111.0, 201.0, 10.0, 100.0]  # A at step 10: one less
+    assert list(table["q25"]) == [110.5, 200.5, 9.5, 99.5]
+    assert list(table["n"]) == [3, 3, 3, 3] and table["seeds"].iloc[0] == "0;1;2"
+    assert table["values"].iloc[0] == "110;111;112"
+
+
+def test_the_same_label_pools_two_sweeps_and_bad_sources_name_the_problem(sweep, tmp_path):
+    other = tmp_path / "other"
+    write_run(other, "dataset_size=3000", 0, {"algo": "a", "dataset_size": 3000},
+              {"step": [20], "eval/return_mean": [7.0]})
+    table = summarise([Source("A", sweep, {"algo": "a"}), Source("A", other)], "dataset_size",
+                      "eval/return_mean")
+    assert list(table["value"]) == [100.0, 1000.0, 3000.0]
+    with pytest.raises(FileNotFoundError, match="no finished run"):
+        summarise([Source("C", sweep, {"algo": "c"})], "dataset_size", "eval/return_mean")
+    with pytest.raises(KeyError, match="no row at step 15"):
+        summarise([Source("A", sweep, {}, 15)], "dataset_size", "eval/return_mean")
+    with pytest.raises(KeyError, match="no column"):
+        summarise([Source("A", sweep)], "dataset_size", "eval/return_max")
+
+
+def test_curves_and_the_cli_write_the_table_and_the_figure(sweep, tmp_path):
+    online = compare.curves([Source("online", sweep, {"algo": "b", "dataset_size": "100"})],
+                            "eval/return_mean")["online"]
+    assert list(online.index) == [10, 20] and list(online["median"]) == [110.0, 111.0]
+    out = tmp_path / "figure" / "sizes"
+    table = compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=a",
+                          "--curve", f"B online={sweep}:algo=b,dataset_size=1000",
+                          "--reference", "target=150", "--out", str(out)])
+    assert pd.read_csv(out.with_suffix(".csv"))["median"].tolist() == table["median"].tolist()
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(SystemExit):
+        compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=z",
+                      "--out", str(out)])
