@@ -1,0 +1,320 @@
+"""Online TD3 and SAC on dm_control cart-pole balance: the online baseline of NOPG's cart-pole.
+
+NOPG (``recipes.nopg_cartpole``) learns to balance from at most 3000 random transitions and no
+further interaction; this recipe gives the online methods' greedy return against the number
+of environment steps they collected, so the two can be read off the same x-axis. TorchRL's
+own pieces, wired by the shared pipeline: ``TD3Loss`` or ``SACLoss`` (twin Q-networks and
+their targets, updated with ``SoftUpdate``), a ``Collector`` and a uniform
+``TensorDictReplayBuffer`` on ``dmc:cartpole/balance`` (force in [-1, 1], 1000-step episodes,
+return at most 1000).
+
+Settings: the first ``init_random_frames`` steps take uniformly random actions, then every
+batch of ``frames_per_batch`` steps is followed by ``updates_per_batch`` gradient updates
+(one per step by default). The policy is NOPG's: one hidden layer of ``hidden`` ReLU units and
+a force ``tanh(f(s))``; TD3 explores with Gaussian noise of std ``exploration_noise`` on it
+and steps its actor every ``policy_delay`` critic updates (target-policy smoothing at
+TorchRL's defaults); SAC's actor is the same network with a second head for the scale of a
+tanh-squashed Gaussian whose mean action ``tanh(loc)`` is evaluated, and learns its entropy
+weight alpha (TorchRL's defaults: alpha 1 at first, target entropy -1). The critics are MLPs
+of ``critic_hidden`` ReLU units on (observation, action). Every ``eval_every`` steps the greedy
+policy is evaluated on ``eval_episodes`` 1000-step episodes from fixed initial states and a
+checkpoint is written (``--resume`` continues from it). A multiple of 1000 for
+``eval_every`` keeps the collector's segments aligned with the episodes.
+
+Outputs: ``metrics.csv`` (per evaluation: ``eval/return_mean``, ``eval/return_std``, the
+training losses, SAC's alpha and the finished training episodes' return since the last row,
+updates, time) and ``learning_curve.png``. Both methods over seeds, with the sweep::
+
+    python -m pipeline.sweep recipes.online_cartpole --seeds 0 1 2 --vary algo=td3,sac \\
+        --out runs/online_cartpole
+
+Run ``python -m recipes.online_cartpole --help`` for every option; ``--preset smoke`` runs in
+well under a minute.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import pandas as pd
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    NormalParamExtractor,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.modules import MLP, AdditiveGaussianModule, ProbabilisticActor, ValueOperator
+from torchrl.modules.distributions import TanhNormal
+from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss
+
+from modules.policies import TanhPolicy
+from pipeline.cartpole import ENV_NAME, EPISODE_STEPS
+from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import CSVLogger, plot_learning_curves, progress
+from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.online_cartpole"
+EVAL_SEED_OFFSET = 1_000_003
+SEGMENT_SEED_STRIDE = 7_919
+MAX_ACTION = 1.0  # dm_control's force bounds are [-1, 1]
+LABELS = {"td3": "TD3", "sac": "SAC"}
+
+
+@dataclass(frozen=True)
+class OnlineCartpoleConfig(RecipeConfig):
+    algo: Literal["td3", "sac"] = param("td3", "TD3 (TorchRL's TD3Loss) or SAC (SACLoss).")
+    num_frames: int = param(50_000, "Environment steps collected in total.")
+    frames_per_batch: int = param(10, "Steps per collector batch.")
+    updates_per_batch: int = param(10, "Gradient updates after each collector batch.")
+    init_random_frames: int = param(5_000, "Steps taken with uniformly random actions first.")
+    buffer_size: int = param(100_000, "Replay buffer capacity (transitions).")
+    batch_size: int = param(256, "Transitions per gradient update.")
+    lr: float = param(3e-4, "Adam learning rate of the actor, the critics and SAC's alpha.")
+    hidden: int = param(50, "ReLU units of the policy's hidden layer (NOPG's policy).")
+    critic_hidden: tuple[int, ...] = param((256, 256), "Hidden layer widths of each critic.")
+    loss_function: Literal["l2", "smooth_l1"] = param(
+        "l2", "Critic regression loss (the TD3 and SAC papers' l2; TorchRL's default is "
+              "smooth_l1).")
+    gamma: float = param(0.99, "Discount factor.")
+    tau: float = param(0.005, "Polyak factor of the target networks, after every update.")
+    exploration_noise: float = param(0.1, "TD3: std of the Gaussian noise on the collected "
+                                          "actions (clipped to [-1, 1]).")
+    policy_delay: int = param(2, "TD3: critic updates per actor update.")
+    eval_every: int = param(5_000, "Steps between evaluations and checkpoints.")
+    eval_episodes: int = param(5, "Greedy 1000-step evaluation episodes (fixed initial "
+                                  "states).")
+
+    def validate(self) -> None:
+        for name in ("num_frames", "frames_per_batch", "updates_per_batch", "buffer_size",
+                     "batch_size", "hidden", "policy_delay", "eval_every", "eval_episodes"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(len(self.critic_hidden) >= 1 and min(self.critic_hidden) >= 1,
+                f"critic_hidden needs positive widths, got {self.critic_hidden}")
+        require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
+        require(self.init_random_frames % self.frames_per_batch == 0,
+                f"init_random_frames ({self.init_random_frames}) must be a multiple of "
+                f"frames_per_batch ({self.frames_per_batch})")
+        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        require(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau}")
+        require(self.exploration_noise >= 0, "exploration_noise must be >= 0")
+        require(self.eval_every % self.frames_per_batch == 0,
+                f"eval_every ({self.eval_every}) must be a multiple of frames_per_batch "
+                f"({self.frames_per_batch})")
+        require(self.num_frames % self.eval_every == 0,
+                f"num_frames ({self.num_frames}) must be a multiple of eval_every "
+                f"({self.eval_every})")
+        require(self.batch_size <= self.buffer_size, "batch_size must be <= buffer_size")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(num_frames=2_000, init_random_frames=500, buffer_size=2_000, batch_size=64,
+                  critic_hidden=(64, 64), updates_per_batch=2, eval_every=1_000,
+                  eval_episodes=1),
+    "default": {},
+    "paper": dict(num_frames=100_000),
+}
+
+Update = Callable[[TensorDictBase, int], dict[str, float]]
+
+
+@dataclass
+class Agent:
+    """The loss (actor, twin critics, targets), the collector's behaviour policy, the greedy
+    policy that is evaluated, the optimisers, and one gradient update of them all."""
+
+    loss: LossModule
+    policy: TensorDictModuleBase
+    greedy: TensorDictModuleBase
+    optimizers: dict[str, torch.optim.Optimizer]
+    update: Update  # (sample [batch_size], update number from 1) -> the losses' values
+
+
+def build_agent(config: OnlineCartpoleConfig, env: EnvBase) -> Agent:
+    """TD3 or SAC with NOPG's policy network and ``critic_hidden`` critics."""
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_dim = env.action_spec.shape[-1]
+    critic = ValueOperator(MLP(in_features=obs_dim + act_dim, out_features=1,
+                               num_cells=list(config.critic_hidden),
+                               activation_class=torch.nn.ReLU),
+                           in_keys=["observation", "action"])
+    build = _build_td3 if config.algo == "td3" else _build_sac
+    return build(config, env, critic, obs_dim, act_dim)
+
+
+def _build_td3(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
+               act_dim: int) -> Agent:
+    actor = TensorDictModule(TanhPolicy(obs_dim, act_dim, config.hidden, MAX_ACTION,
+                                        stochastic=False), ["observation"], ["action"])
+    loss = TD3Loss(actor, critic, action_spec=env.action_spec,
+                   loss_function=config.loss_function)
+    loss.make_value_estimator(gamma=config.gamma)
+    optimizers = {"actor": _adam(loss.actor_network_params, config),
+                  "critic": _adam(loss.qvalue_network_params, config)}
+    # Constant noise: sigma starts and stays at exploration_noise; actions projected on the spec.
+    noise = AdditiveGaussianModule(env.action_spec, sigma_init=config.exploration_noise,
+                                   sigma_end=config.exploration_noise)
+
+    def update(sample: TensorDictBase, number: int) -> dict[str, float]:
+        loss_qvalue, _ = loss.value_loss(sample)
+        _step(optimizers["critic"], loss_qvalue)
+        values = {"loss_qvalue": loss_qvalue.item()}
+        if number % config.policy_delay == 0:
+            loss_actor, _ = loss.actor_loss(sample)
+            _step(optimizers["actor"], loss_actor)
+            values["loss_actor"] = loss_actor.item()
+        return values
+
+    return Agent(loss, TensorDictSequential(actor, noise), actor, optimizers, update)
+
+
+def _build_sac(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
+               act_dim: int) -> Agent:
+    net = torch.nn.Sequential(torch.nn.Linear(obs_dim, config.hidden), torch.nn.ReLU(),
+                              torch.nn.Linear(config.hidden, 2 * act_dim),
+                              NormalParamExtractor())  # [B, 2 act_dim] -> loc, scale [B, act_dim]
+    actor = ProbabilisticActor(TensorDictModule(net, ["observation"], ["loc", "scale"]),
+                               in_keys=["loc", "scale"], out_keys=["action"],
+                               spec=env.action_spec, distribution_class=TanhNormal,
+                               distribution_kwargs={"low": -MAX_ACTION, "high": MAX_ACTION})
+    loss = SACLoss(actor, critic, action_spec=env.action_spec,
+                   loss_function=config.loss_function)
+    loss.make_value_estimator(gamma=config.gamma)
+    optimizers = {"actor": _adam(loss.actor_network_params, config),
+                  "critic": _adam(loss.qvalue_network_params, config),
+                  "alpha": torch.optim.Adam([loss.log_alpha], lr=config.lr)}
+
+    def update(sample: TensorDictBase, number: int) -> dict[str, float]:
+        # Each loss reaches only its own parameters (the actor's sees detached critics, the
+        # critics' targets are computed without gradients), so one backward serves all three.
+        losses = loss(sample)
+        for optimizer in optimizers.values():
+            optimizer.zero_grad()
+        (losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_alpha"]).backward()
+        for optimizer in optimizers.values():
+            optimizer.step()
+        return {"loss_actor": losses["loss_actor"].item(),
+                "loss_qvalue": losses["loss_qvalue"].item(), "alpha": losses["alpha"].item()}
+
+    return Agent(loss, actor, actor, optimizers, update)
+
+
+def _adam(params: TensorDictBase, config: OnlineCartpoleConfig) -> torch.optim.Adam:
+    return torch.optim.Adam(params.values(True, True), lr=config.lr)
+
+
+def _step(optimizer: torch.optim.Optimizer, loss_value: torch.Tensor) -> None:
+    optimizer.zero_grad()
+    loss_value.backward()
+    optimizer.step()
+
+
+def train(config: OnlineCartpoleConfig, run: Run) -> pd.DataFrame:
+    """Train, evaluate, log and checkpoint; return the metrics table."""
+    out = prepare_run_dir(run, RECIPE)
+    seed_everything(config.seed)
+    env = make_env(ENV_NAME, seed=config.seed)
+    eval_env = make_env(ENV_NAME)
+    agent = build_agent(config, env)
+    target_updater = SoftUpdate(agent.loss, tau=config.tau)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
+                                    batch_size=config.batch_size)
+    objects = {"loss": agent.loss, "policy": agent.policy, "buffer": buffer,
+               **{f"optimizer_{name}": opt for name, opt in agent.optimizers.items()}}
+    counters = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
+    if run.resume:
+        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
+    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["frames"] if run.resume else None)
+    bar = progress(total=config.num_frames, enabled=run.progress, desc="online_cartpole")
+    bar.update(counters["frames"])
+    start = time.perf_counter() - counters["elapsed_s"]
+    while counters["frames"] < config.num_frames:
+        # One collector per evaluation interval, seeded from the frame count: a resumed run
+        # rebuilds exactly the collector an uninterrupted run builds at this point.
+        env.set_seed(config.seed + SEGMENT_SEED_STRIDE * (counters["frames"] // config.eval_every))
+        collector = Collector(
+            env, agent.policy, frames_per_batch=config.frames_per_batch,
+            total_frames=config.eval_every,
+            init_random_frames=max(0, config.init_random_frames - counters["frames"]),
+            auto_register_policy_transforms=False,  # feed-forward policies: no InitTracker
+        )
+        train_stats = _TrainStats()
+        for batch in collector:
+            buffer.extend(batch.reshape(-1))
+            counters["frames"] += batch.numel()
+            train_stats.add_episodes(batch)
+            if counters["frames"] >= config.init_random_frames:
+                for _ in range(config.updates_per_batch):
+                    counters["updates"] += 1
+                    train_stats.add_losses(agent.update(buffer.sample(), counters["updates"]))
+                    target_updater.step()
+            bar.update(batch.numel())
+        collector.shutdown(close_env=False)
+        returns = evaluate_policy(eval_env, agent.greedy, episodes=config.eval_episodes,
+                                  max_steps=EPISODE_STEPS, seed=config.seed + EVAL_SEED_OFFSET)
+        counters["elapsed_s"] = time.perf_counter() - start
+        row = {**train_stats.summary(), "train/updates": counters["updates"],
+               "eval/return_mean": returns.mean().item(),
+               "eval/return_std": returns.std(correction=0).item(),
+               "time/elapsed_s": counters["elapsed_s"],
+               "time/fps": counters["frames"] / counters["elapsed_s"]}
+        logger.log(counters["frames"], row)
+        bar.set_postfix(eval_return=f"{row['eval/return_mean']:.1f}")
+        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
+    bar.close()
+    logger.close()
+    label = LABELS[config.algo]
+    plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
+                         out_png=out / "learning_curve.png", labels=[label],
+                         title=f"{label} on {ENV_NAME}")
+    return pd.read_csv(out / METRICS_FILE)
+
+
+class _TrainStats:
+    """Means of the training losses and finished-episode returns since the last log row."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, list[float]] = {}
+        self.episode_returns: list[float] = []
+
+    def add_losses(self, values: dict[str, float]) -> None:
+        for name, value in values.items():
+            self.values.setdefault(name, []).append(value)
+
+    def add_episodes(self, batch: TensorDictBase) -> None:
+        done = batch["next", "done"].squeeze(-1)  # [frames_per_batch]
+        self.episode_returns.extend(batch["next", "episode_reward"][done].flatten().tolist())
+
+    def summary(self) -> dict[str, float]:
+        row = {f"train/{name}": sum(values) / len(values) for name, values in self.values.items()}
+        if self.episode_returns:
+            row["train/episode_return"] = sum(self.episode_returns) / len(self.episode_returns)
+        return row
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(OnlineCartpoleConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/online_cartpole")
+    metrics = train(run.config, run)
+    final = metrics["eval/return_mean"].iloc[-1]
+    print(f"{LABELS[run.config.algo]}: final greedy return {final:.1f} "
+          f"(best {metrics['eval/return_mean'].max():.1f}) after "
+          f"{int(metrics['step'].iloc[-1])} environment steps in "
+          f"{metrics['time/elapsed_s'].iloc[-1]:.0f} s; outputs in {run.out}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

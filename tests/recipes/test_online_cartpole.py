@@ -1,0 +1,65 @@
+"""Determinism, resume equivalence, config checks and learning of recipes/online_cartpole.py."""
+
+import pytest
+
+from recipes import online_cartpole
+from tests.recipes.resume_check import (
+    assert_crash_and_resume_match,
+    assert_same_metrics,
+    without_wall_clock,
+)
+
+SMOKE = ["--preset", "smoke", "--no-progress"]
+
+
+def run(out, *extra):
+    return online_cartpole.main([*SMOKE, "--out", str(out), *extra])
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_same_seed_gives_identical_metrics(algo, tmp_path):
+    a = run(tmp_path / "a", "--algo", algo, "--seed", "0")
+    b = run(tmp_path / "b", "--algo", algo, "--seed", "0")
+    c = run(tmp_path / "c", "--algo", algo, "--seed", "1")
+    assert list(a["step"]) == [1000, 2000]
+    assert {"eval/return_mean", "eval/return_std", "train/loss_actor", "train/loss_qvalue",
+            "train/episode_return", "train/updates", "time/elapsed_s", "time/fps"} <= set(a.columns)
+    # 500 random steps, then 2 updates after each batch of 10 steps from step 500 on
+    assert list(a["train/updates"]) == [102, 302]
+    assert_same_metrics(a, b)
+    assert not without_wall_clock(a).equals(without_wall_clock(c))
+    assert (tmp_path / "a" / "learning_curve.png").is_file()
+
+
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, monkeypatch):
+    argv = [*SMOKE, "--algo", algo, "--seed", "0"]
+    logged = assert_crash_and_resume_match(online_cartpole, argv, tmp_path, monkeypatch,
+                                           kill_at_save=2)
+    # killed at its second checkpoint: the row at 2000 was logged, the run resumes from 1000
+    assert logged == [1000, 2000]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--eval-every", "1005"], "eval_every (1005) must be a multiple of frames_per_batch (10)"),
+    (["--num-frames", "2500"], "num_frames (2500) must be a multiple of eval_every (1000)"),
+    (["--init-random-frames", "505"], "must be a multiple of frames_per_batch"),
+    (["--algo", "ddpg"], "invalid choice: 'ddpg'"),
+])
+def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        run(tmp_path, *argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "config.json").exists()
+
+
+@pytest.mark.slow
+def test_td3_default_preset_balances(tmp_path):
+    """TD3, the default preset (50k environment steps, about 12 minutes here), seed 0.
+
+    Measured: final greedy return 996.0 (at steps 5k, 10k, ..., 50k: 141.6, 201.8, 544.5,
+    442.1, 944.2, 984.9, 998.4, 998.0, 988.7, 996.0; uniformly random forces score about 330).
+    """
+    metrics = online_cartpole.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
+    assert metrics["eval/return_mean"].iloc[-1] >= 950
