@@ -15,28 +15,26 @@ well under a minute.
 from __future__ import annotations
 
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import pandas as pd
 import torch
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, HardUpdate
 
-from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
-from pipeline.logging import CSVLogger, plot_learning_curves, progress
-from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+from pipeline.logging import plot_learning_curves
+from pipeline.online import train_online
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.dqn_cartpole"
 EVAL_SEED_OFFSET = 1_000_003
-SEGMENT_SEED_STRIDE = 7_919
 EVAL_MAX_STEPS = 10_000  # a cap only: dm_control ends its episodes after 1000 physics steps
 
 
@@ -124,90 +122,33 @@ def train(config: DQNCartpoleConfig, run: Run) -> pd.DataFrame:
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
                                     batch_size=config.batch_size)
-    objects = {"loss": loss, "policy": policy, "optimizer": optimizer, "buffer": buffer}
-    counters = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
-    if run.resume:
-        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
-    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["frames"] if run.resume else None)
-    bar = progress(total=config.num_frames, enabled=run.progress, desc="dqn_cartpole")
-    bar.update(counters["frames"])
-    start = time.perf_counter() - counters["elapsed_s"]
-    while counters["frames"] < config.num_frames:
-        # One collector per evaluation interval, seeded from the frame count: a resumed run
-        # rebuilds exactly the collector an uninterrupted run builds at this point.
-        env.set_seed(config.seed + SEGMENT_SEED_STRIDE * (counters["frames"] // config.eval_every))
-        collector = Collector(
-            env, policy, frames_per_batch=config.frames_per_batch,
-            total_frames=config.eval_every,
-            init_random_frames=max(0, config.init_random_frames - counters["frames"]),
-        )
-        train_stats = _TrainStats()
-        for batch in collector:
-            buffer.extend(batch.reshape(-1))
-            counters["frames"] += batch.numel()
-            explore.step(batch.numel())
-            train_stats.add_episodes(batch)
-            if counters["frames"] >= config.init_random_frames:
-                for _ in range(config.updates_per_batch):
-                    train_stats.add_loss(_update(loss, optimizer, buffer, config))
-                    counters["updates"] += 1
-                    if counters["updates"] % config.target_update_interval == 0:
-                        target_updater.step()
-            bar.update(batch.numel())
-        collector.shutdown(close_env=False)
-        returns = evaluate_policy(eval_env, policy, episodes=config.eval_episodes,
-                                  max_steps=EVAL_MAX_STEPS,
-                                  seed=config.seed + EVAL_SEED_OFFSET)
-        counters["elapsed_s"] = time.perf_counter() - start
-        row = {**train_stats.summary(), "train/epsilon": float(explore.eps),
-               "train/updates": counters["updates"],
-               "eval/return_mean": returns.mean().item(),
-               "eval/return_std": returns.std(correction=0).item(),
-               "time/elapsed_s": counters["elapsed_s"],
-               "time/fps": counters["frames"] / counters["elapsed_s"]}
-        logger.log(counters["frames"], row)
-        bar.set_postfix(eval_return=f"{row['eval/return_mean']:.1f}")
-        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
-    bar.close()
-    logger.close()
+
+    def update(number: int) -> dict[str, float]:
+        loss_value = loss(buffer.sample())["loss"]
+        optimizer.zero_grad()
+        loss_value.backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+        optimizer.step()
+        if number % config.target_update_interval == 0:
+            target_updater.step()
+        return {"loss": loss_value.item()}
+
+    train_online(env, policy, buffer, update,
+                 objects={"loss": loss, "policy": policy, "optimizer": optimizer,
+                          "buffer": buffer},
+                 num_frames=config.num_frames, frames_per_batch=config.frames_per_batch,
+                 updates_per_batch=config.updates_per_batch,
+                 init_random_frames=config.init_random_frames, eval_every=config.eval_every,
+                 evaluate=lambda: evaluate_policy(eval_env, policy, episodes=config.eval_episodes,
+                                                  max_steps=EVAL_MAX_STEPS,
+                                                  seed=config.seed + EVAL_SEED_OFFSET),
+                 seed=config.seed, out=out, run=run, desc="dqn_cartpole",
+                 after_batch=explore.step,
+                 row_extras=lambda: {"train/epsilon": float(explore.eps)})
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=["DQN"],
                          title=f"DQN on {config.env}")
     return pd.read_csv(out / METRICS_FILE)
-
-
-def _update(loss: DQNLoss, optimizer: torch.optim.Optimizer, buffer: TensorDictReplayBuffer,
-            config: DQNCartpoleConfig) -> float:
-    sample = buffer.sample()
-    loss_value = loss(sample)["loss"]
-    optimizer.zero_grad()
-    loss_value.backward()
-    torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-    optimizer.step()
-    return loss_value.item()
-
-
-class _TrainStats:
-    """Means of the training losses and finished-episode returns since the last log row."""
-
-    def __init__(self) -> None:
-        self.losses: list[float] = []
-        self.episode_returns: list[float] = []
-
-    def add_loss(self, value: float) -> None:
-        self.losses.append(value)
-
-    def add_episodes(self, batch) -> None:
-        done = batch["next", "done"].squeeze(-1)
-        self.episode_returns.extend(batch["next", "episode_reward"][done].flatten().tolist())
-
-    def summary(self) -> dict[str, float]:
-        row = {}
-        if self.losses:
-            row["train/loss"] = sum(self.losses) / len(self.losses)
-        if self.episode_returns:
-            row["train/episode_return"] = sum(self.episode_returns) / len(self.episode_returns)
-        return row
 
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:

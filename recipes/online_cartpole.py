@@ -35,7 +35,6 @@ well under a minute.
 from __future__ import annotations
 
 import sys
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -49,7 +48,6 @@ from tensordict.nn import (
     TensorDictModuleBase,
     TensorDictSequential,
 )
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, AdditiveGaussianModule, ProbabilisticActor, ValueOperator
@@ -58,16 +56,16 @@ from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss
 
 from modules.policies import TanhPolicy
 from pipeline.cartpole import ENV_NAME, EPISODE_STEPS
-from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
+from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
-from pipeline.logging import CSVLogger, plot_learning_curves, progress
-from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
+from pipeline.logging import plot_learning_curves
+from pipeline.online import train_online
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.online_cartpole"
 EVAL_SEED_OFFSET = 1_000_003
-SEGMENT_SEED_STRIDE = 7_919
 MAX_ACTION = 1.0  # dm_control's force bounds are [-1, 1]
 LABELS = {"td3": "TD3", "sac": "SAC"}
 
@@ -231,77 +229,28 @@ def train(config: OnlineCartpoleConfig, run: Run) -> pd.DataFrame:
     target_updater = SoftUpdate(agent.loss, tau=config.tau)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
                                     batch_size=config.batch_size)
-    objects = {"loss": agent.loss, "policy": agent.policy, "buffer": buffer,
-               **{f"optimizer_{name}": opt for name, opt in agent.optimizers.items()}}
-    counters = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
-    if run.resume:
-        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
-    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["frames"] if run.resume else None)
-    bar = progress(total=config.num_frames, enabled=run.progress, desc="online_cartpole")
-    bar.update(counters["frames"])
-    start = time.perf_counter() - counters["elapsed_s"]
-    while counters["frames"] < config.num_frames:
-        # One collector per evaluation interval, seeded from the frame count: a resumed run
-        # rebuilds exactly the collector an uninterrupted run builds at this point.
-        env.set_seed(config.seed + SEGMENT_SEED_STRIDE * (counters["frames"] // config.eval_every))
-        collector = Collector(
-            env, agent.policy, frames_per_batch=config.frames_per_batch,
-            total_frames=config.eval_every,
-            init_random_frames=max(0, config.init_random_frames - counters["frames"]),
-            auto_register_policy_transforms=False,  # feed-forward policies: no InitTracker
-        )
-        train_stats = _TrainStats()
-        for batch in collector:
-            buffer.extend(batch.reshape(-1))
-            counters["frames"] += batch.numel()
-            train_stats.add_episodes(batch)
-            if counters["frames"] >= config.init_random_frames:
-                for _ in range(config.updates_per_batch):
-                    counters["updates"] += 1
-                    train_stats.add_losses(agent.update(buffer.sample(), counters["updates"]))
-                    target_updater.step()
-            bar.update(batch.numel())
-        collector.shutdown(close_env=False)
-        returns = evaluate_policy(eval_env, agent.greedy, episodes=config.eval_episodes,
-                                  max_steps=EPISODE_STEPS, seed=config.seed + EVAL_SEED_OFFSET)
-        counters["elapsed_s"] = time.perf_counter() - start
-        row = {**train_stats.summary(), "train/updates": counters["updates"],
-               "eval/return_mean": returns.mean().item(),
-               "eval/return_std": returns.std(correction=0).item(),
-               "time/elapsed_s": counters["elapsed_s"],
-               "time/fps": counters["frames"] / counters["elapsed_s"]}
-        logger.log(counters["frames"], row)
-        bar.set_postfix(eval_return=f"{row['eval/return_mean']:.1f}")
-        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
-    bar.close()
-    logger.close()
+
+    def update(number: int) -> dict[str, float]:
+        values = agent.update(buffer.sample(), number)
+        target_updater.step()
+        return values
+
+    train_online(env, agent.policy, buffer, update,
+                 objects={"loss": agent.loss, "policy": agent.policy, "buffer": buffer,
+                          **{f"optimizer_{name}": opt for name, opt in agent.optimizers.items()}},
+                 num_frames=config.num_frames, frames_per_batch=config.frames_per_batch,
+                 updates_per_batch=config.updates_per_batch,
+                 init_random_frames=config.init_random_frames, eval_every=config.eval_every,
+                 evaluate=lambda: evaluate_policy(eval_env, agent.greedy,
+                                                  episodes=config.eval_episodes,
+                                                  max_steps=EPISODE_STEPS,
+                                                  seed=config.seed + EVAL_SEED_OFFSET),
+                 seed=config.seed, out=out, run=run, desc="online_cartpole")
     label = LABELS[config.algo]
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
                          title=f"{label} on {ENV_NAME}")
     return pd.read_csv(out / METRICS_FILE)
-
-
-class _TrainStats:
-    """Means of the training losses and finished-episode returns since the last log row."""
-
-    def __init__(self) -> None:
-        self.values: dict[str, list[float]] = {}
-        self.episode_returns: list[float] = []
-
-    def add_losses(self, values: dict[str, float]) -> None:
-        for name, value in values.items():
-            self.values.setdefault(name, []).append(value)
-
-    def add_episodes(self, batch: TensorDictBase) -> None:
-        done = batch["next", "done"].squeeze(-1)  # [frames_per_batch]
-        self.episode_returns.extend(batch["next", "episode_reward"][done].flatten().tolist())
-
-    def summary(self) -> dict[str, float]:
-        row = {f"train/{name}": sum(values) / len(values) for name, values in self.values.items()}
-        if self.episode_returns:
-            row["train/episode_return"] = sum(self.episode_returns) / len(self.episode_returns)
-        return row
 
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:

@@ -3,6 +3,7 @@
 import pandas as pd
 import pytest
 
+from pipeline import online
 from pipeline.config import ConfigError
 from recipes import dqn_cartpole
 from tests.recipes.resume_check import (
@@ -31,7 +32,7 @@ def test_same_seed_gives_identical_metrics(tmp_path):
 def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypatch):
     argv = [*SMOKE, "--seed", "3", "--num-frames", "3000"]
     logged = assert_crash_and_resume_match(dqn_cartpole, argv, tmp_path, monkeypatch,
-                                           kill_at_save=2)
+                                           kill_at_save=2, saver=online)
     assert logged == [1000, 2000]  # the row at 2000 was logged, its checkpoint never written
 
 

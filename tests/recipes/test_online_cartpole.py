@@ -2,6 +2,7 @@
 
 import pytest
 
+from pipeline import online
 from recipes import online_cartpole
 from tests.recipes.resume_check import (
     assert_crash_and_resume_match,
@@ -35,7 +36,7 @@ def test_same_seed_gives_identical_metrics(algo, tmp_path):
 def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     argv = [*SMOKE, "--algo", algo, "--seed", "0"]
     logged = assert_crash_and_resume_match(online_cartpole, argv, tmp_path, monkeypatch,
-                                           kill_at_save=2)
+                                           kill_at_save=2, saver=online)
     # killed at its second checkpoint: the row at 2000 was logged, the run resumes from 1000
     assert logged == [1000, 2000]
 

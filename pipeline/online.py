@@ -1,0 +1,114 @@
+"""The loop of online off-policy training: collect, store, update, evaluate, checkpoint.
+
+A TorchRL ``Collector`` runs the behaviour policy in ``env`` (uniformly random actions for the
+first ``init_random_frames`` steps), every batch goes into the replay buffer, and after each
+batch ``updates_per_batch`` updates run. Every ``eval_every`` steps the policy is evaluated, a
+row is logged to ``metrics.csv`` and a checkpoint is written. One collector is built per
+evaluation interval and ``env`` is seeded from the step count, so a run resumed from a
+checkpoint (``--resume``) rebuilds exactly the collector the uninterrupted run builds there
+and ends with the same metrics (the episode in progress is cut at those boundaries: with
+``eval_every`` a multiple of the episode length they fall between episodes).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import ReplayBuffer
+from torchrl.envs import EnvBase
+
+from pipeline.checkpoint import load_checkpoint, save_checkpoint
+from pipeline.config import Run
+from pipeline.logging import CSVLogger, progress
+from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE
+
+#: Added to the seed, times the index of the evaluation interval, to seed each interval's env.
+SEGMENT_SEED_STRIDE = 7_919
+
+#: One update: called with the number of the update (from 1), returns the scalars to log.
+Update = Callable[[int], dict[str, float]]
+
+
+def train_online(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase],
+                 buffer: ReplayBuffer, update: Update, *, objects: dict, num_frames: int,
+                 frames_per_batch: int, updates_per_batch: int, init_random_frames: int,
+                 eval_every: int, evaluate: Callable[[], torch.Tensor], seed: int, out: Path,
+                 run: Run, desc: str = "train",
+                 after_batch: Callable[[int], None] | None = None,
+                 row_extras: Callable[[], dict[str, float]] | None = None) -> None:
+    """Collect ``num_frames`` steps of ``policy`` in ``env``, training as they come.
+
+    ``after_batch(frames)`` is called with the size of each collected batch (an annealed
+    exploration schedule steps there). Each evaluation logs, at the step count, the means since
+    the last row of every scalar ``update`` returned (``train/<name>``) and of the finished
+    training episodes' return (``train/episode_return``), ``row_extras()``, ``train/updates``,
+    ``eval/return_mean`` and ``eval/return_std`` of ``evaluate()``'s returns, ``time/elapsed_s``
+    and ``time/fps``; then ``objects`` (modules, optimisers, the buffer) are checkpointed.
+    """
+    counters = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
+    if run.resume:
+        counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
+    logger = CSVLogger(out / METRICS_FILE, resume_step=counters["frames"] if run.resume else None)
+    bar = progress(total=num_frames, enabled=run.progress, desc=desc)
+    bar.update(counters["frames"])
+    start = time.perf_counter() - counters["elapsed_s"]
+    while counters["frames"] < num_frames:
+        env.set_seed(seed + SEGMENT_SEED_STRIDE * (counters["frames"] // eval_every))
+        collector = Collector(
+            env, policy, frames_per_batch=frames_per_batch, total_frames=eval_every,
+            init_random_frames=max(0, init_random_frames - counters["frames"]),
+            auto_register_policy_transforms=False,  # feed-forward policies: no InitTracker
+        )
+        stats = _TrainStats()
+        for batch in collector:
+            buffer.extend(batch.reshape(-1))
+            counters["frames"] += batch.numel()
+            if after_batch is not None:
+                after_batch(batch.numel())
+            stats.add_episodes(batch)
+            if counters["frames"] >= init_random_frames:
+                for _ in range(updates_per_batch):
+                    counters["updates"] += 1
+                    stats.add_scalars(update(counters["updates"]))
+            bar.update(batch.numel())
+        collector.shutdown(close_env=False)
+        returns = evaluate()
+        counters["elapsed_s"] = time.perf_counter() - start
+        row = {**stats.summary(), **(row_extras() if row_extras is not None else {}),
+               "train/updates": counters["updates"],
+               "eval/return_mean": returns.mean().item(),
+               "eval/return_std": returns.std(correction=0).item(),
+               "time/elapsed_s": counters["elapsed_s"],
+               "time/fps": counters["frames"] / counters["elapsed_s"]}
+        logger.log(counters["frames"], row)
+        bar.set_postfix(eval_return=f"{row['eval/return_mean']:.1f}")
+        save_checkpoint(out / CHECKPOINT_FILE, objects, counters)
+    bar.close()
+    logger.close()
+
+
+class _TrainStats:
+    """Means of the update scalars and finished-episode returns since the last log row."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, list[float]] = {}
+        self.episode_returns: list[float] = []
+
+    def add_scalars(self, values: dict[str, float]) -> None:
+        for name, value in values.items():
+            self.values.setdefault(name, []).append(value)
+
+    def add_episodes(self, batch: TensorDictBase) -> None:
+        done = batch["next", "done"].squeeze(-1)  # [frames_per_batch]
+        self.episode_returns.extend(batch["next", "episode_reward"][done].flatten().tolist())
+
+    def summary(self) -> dict[str, float]:
+        row = {f"train/{name}": sum(values) / len(values) for name, values in self.values.items()}
+        if self.episode_returns:
+            row["train/episode_return"] = sum(self.episode_returns) / len(self.episode_returns)
+        return row
