@@ -7,8 +7,9 @@ quartiles, mean, and every seed's value. Online learners can be drawn on the sam
 curves of the metric against their own step (environment steps), so "n transitions of
 offline data" and "n transitions of interaction" line up.
 
-A method is ``LABEL=DIR[:KEY=VALUE,...][@STEP]``: the runs under ``DIR`` whose config has
-those values, at ``STEP``; the same label given twice pools the runs of both sweeps. CLI::
+A method is ``LABEL=DIR[:KEY=VALUE,...][@STEP][#METRIC]``: the runs under ``DIR`` whose config
+has those values, at ``STEP``, read in ``METRIC`` instead of the figure's metric (offline DDPG's
+``eval/return_best``, say); the same label given twice pools the runs of both sweeps. CLI::
 
     python -m pipeline.compare --field dataset_size --metric eval/return_mean \\
         --method "NOPG-D=runs/nopg_sizes" --method "TD3+BC=runs/baselines:algo=td3bc@5000" \\
@@ -32,28 +33,31 @@ import pandas as pd
 from pipeline.logging import STEP, read_metrics
 
 TABLE_COLUMNS = ["method", "value", "n", "median", "q25", "q75", "mean", "seeds", "values"]
-_SPEC = re.compile(r"^(?P<label>[^=]+)=(?P<dir>[^:@]+)(?::(?P<filter>[^@]*))?(?:@(?P<step>\d+))?$")
+_SPEC = re.compile(r"^(?P<label>[^=]+)=(?P<dir>[^:@#]+)(?::(?P<filter>[^@#]*))?"
+                   r"(?:@(?P<step>\d+))?(?:#(?P<metric>.+))?$")
 
 
 @dataclass(frozen=True)
 class Source:
-    """Runs under ``directory`` whose config matches ``where``, read at ``step`` (None: last)."""
+    """Runs under ``directory`` whose config matches ``where``, read at ``step`` (None: last),
+    in ``metric`` (None: the figure's)."""
 
     label: str
     directory: Path
     where: dict[str, str] = field(default_factory=dict)
     step: int | None = None
+    metric: str | None = None
 
 
 def parse_source(spec: str) -> Source:
-    """``LABEL=DIR[:KEY=VALUE,...][@STEP]`` as a :class:`Source`.
+    """``LABEL=DIR[:KEY=VALUE,...][@STEP][#METRIC]`` as a :class:`Source`.
 
     Raises:
         ValueError: for a spec of another shape.
     """
     match = _SPEC.match(spec)
     if match is None:
-        raise ValueError(f"expected LABEL=DIR[:KEY=VALUE,...][@STEP], got {spec!r}")
+        raise ValueError(f"expected LABEL=DIR[:KEY=VALUE,...][@STEP][#METRIC], got {spec!r}")
     where = {}
     for pair in filter(None, (match["filter"] or "").split(",")):
         key, sep, value = pair.partition("=")
@@ -61,7 +65,7 @@ def parse_source(spec: str) -> Source:
             raise ValueError(f"filter {pair!r} of {spec!r} is not KEY=VALUE")
         where[key] = value
     step = None if match["step"] is None else int(match["step"])
-    return Source(match["label"].strip(), Path(match["dir"]), where, step)
+    return Source(match["label"].strip(), Path(match["dir"]), where, step, match["metric"])
 
 
 def runs_of(source: Source) -> list[tuple[dict, pd.DataFrame]]:
@@ -104,8 +108,8 @@ def summarise(sources: Sequence[Source], field_name: str, metric: str) -> pd.Dat
     for source in sources:
         for config, metrics in runs_of(source):
             key = (source.label, float(config[field_name]))
-            values.setdefault(key, {})[int(config["seed"])] = value_at(metrics, metric,
-                                                                       source.step)
+            values.setdefault(key, {})[int(config["seed"])] = value_at(
+                metrics, source.metric or metric, source.step)
     order = {}
     for source in sources:
         order.setdefault(source.label, len(order))
@@ -127,7 +131,8 @@ def curves(sources: Sequence[Source], metric: str) -> dict[str, pd.DataFrame]:
     """Per label: the median and quartiles of ``metric`` over seeds at each step."""
     result = {}
     for source in sources:
-        series = [metrics.set_index(STEP)[metric] for _, metrics in runs_of(source)]
+        series = [metrics.set_index(STEP)[source.metric or metric]
+                  for _, metrics in runs_of(source)]
         frame = pd.concat(series, axis=1)
         result[source.label] = pd.DataFrame({"median": frame.median(axis=1),
                                              "q25": frame.quantile(0.25, axis=1),
@@ -173,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     parser.add_argument("--field", required=True, help="Config field on the x axis.")
     parser.add_argument("--metric", default="eval/return_mean", help="Metric on the y axis.")
     parser.add_argument("--method", action="append", default=[], required=True,
-                        help="LABEL=DIR[:KEY=VALUE,...][@STEP] (repeatable).")
+                        help="LABEL=DIR[:KEY=VALUE,...][@STEP][#METRIC] (repeatable).")
     parser.add_argument("--curve", action="append", default=[],
                         help="LABEL=DIR[:KEY=VALUE,...]: an online learner's curve.")
     parser.add_argument("--reference", action="append", default=[],

@@ -26,7 +26,8 @@ def sweep(tmp_path):
                 value = size / 10 + 100 * algo_index + seed
                 write_run(tmp_path, f"algo={algo},dataset_size={size}", seed,
                           {"algo": algo, "dataset_size": size},
-                          {"step": [10, 20], "eval/return_mean": [value - 1, value]})
+                          {"step": [10, 20], "eval/return_mean": [value - 1, value],
+                           "eval/return_best": [value + 10, value + 10]})
     return tmp_path
 
 
@@ -34,6 +35,8 @@ def test_parse_source_reads_label_directory_filter_and_step():
     assert parse_source("TD3+BC=runs/x:algo=td3bc,updates=5000@5000") == Source(
         "TD3+BC", compare.Path("runs/x"), {"algo": "td3bc", "updates": "5000"}, 5000)
     assert parse_source("NOPG-D=runs/y") == Source("NOPG-D", compare.Path("runs/y"), {}, None)
+    assert parse_source("DDPG=runs/z@10#eval/return_best") == Source(
+        "DDPG", compare.Path("runs/z"), {}, 10, "eval/return_best")
     with pytest.raises(ValueError, match="LABEL=DIR"):
         parse_source("no label")
     with pytest.raises(ValueError, match="not KEY=VALUE"):
@@ -50,6 +53,9 @@ def test_summarise_gives_median_quartiles_per_value_in_method_order(sweep):
     assert list(table["q25"]) == [110.5, 200.5, 9.5, 99.5]
     assert list(table["n"]) == [3, 3, 3, 3] and table["seeds"].iloc[0] == "0;1;2"
     assert table["values"].iloc[0] == "110;111;112"
+    best = summarise([Source("A", sweep, {"algo": "a"}, None, "eval/return_best")],
+                     "dataset_size", "eval/return_mean")
+    assert list(best["median"]) == [21.0, 111.0]  # the per-method metric: max so far + 10
 
 
 def test_the_same_label_pools_two_sweeps_and_bad_sources_name_the_problem(sweep, tmp_path):
