@@ -23,7 +23,7 @@ from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 
 from pipeline.checkpoint import load_checkpoint, save_checkpoint
-from pipeline.config import Run
+from pipeline.config import Run, require
 from pipeline.logging import CSVLogger, progress
 from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE
 
@@ -32,6 +32,23 @@ SEGMENT_SEED_STRIDE = 7_919
 
 #: One update: called with the number of the update (from 1), returns the scalars to log.
 Update = Callable[[int], dict[str, float]]
+
+
+def require_schedule(config) -> None:
+    """Check the schedule fields an online recipe's config shares (``num_frames``,
+    ``frames_per_batch``, ``eval_every``, ``batch_size``, ``buffer_size``): evaluations fall on
+    batch boundaries and divide the run, and a batch fits in the buffer.
+
+    Raises:
+        ConfigError: naming the fields that do not fit.
+    """
+    require(config.eval_every % config.frames_per_batch == 0,
+            f"eval_every ({config.eval_every}) must be a multiple of frames_per_batch "
+            f"({config.frames_per_batch})")
+    require(config.num_frames % config.eval_every == 0,
+            f"num_frames ({config.num_frames}) must be a multiple of eval_every "
+            f"({config.eval_every})")
+    require(config.batch_size <= config.buffer_size, "batch_size must be <= buffer_size")
 
 
 def train_online(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase],

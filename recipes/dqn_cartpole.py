@@ -30,7 +30,7 @@ from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.online import train_online
+from pipeline.online import require_schedule, train_online
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.dqn_cartpole"
@@ -74,13 +74,7 @@ class DQNCartpoleConfig(RecipeConfig):
         require(self.max_grad_norm > 0, "max_grad_norm must be > 0")
         require(0 <= self.eps_end <= self.eps_init <= 1,
                 f"need 0 <= eps_end <= eps_init <= 1, got {self.eps_end}, {self.eps_init}")
-        require(self.eval_every % self.frames_per_batch == 0,
-                f"eval_every ({self.eval_every}) must be a multiple of frames_per_batch "
-                f"({self.frames_per_batch})")
-        require(self.num_frames % self.eval_every == 0,
-                f"num_frames ({self.num_frames}) must be a multiple of eval_every "
-                f"({self.eval_every})")
-        require(self.batch_size <= self.buffer_size, "batch_size must be <= buffer_size")
+        require_schedule(self)
 
 
 PRESETS: dict[str, dict] = {

@@ -61,7 +61,7 @@ from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.online import train_online
+from pipeline.online import require_schedule, train_online
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.online_cartpole"
@@ -108,13 +108,7 @@ class OnlineCartpoleConfig(RecipeConfig):
         require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
         require(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau}")
         require(self.exploration_noise >= 0, "exploration_noise must be >= 0")
-        require(self.eval_every % self.frames_per_batch == 0,
-                f"eval_every ({self.eval_every}) must be a multiple of frames_per_batch "
-                f"({self.frames_per_batch})")
-        require(self.num_frames % self.eval_every == 0,
-                f"num_frames ({self.num_frames}) must be a multiple of eval_every "
-                f"({self.eval_every})")
-        require(self.batch_size <= self.buffer_size, "batch_size must be <= buffer_size")
+        require_schedule(self)
 
 
 PRESETS: dict[str, dict] = {
