@@ -1,0 +1,189 @@
+"""The optimistic Bellman equation over a Q ensemble (thesis chapter 7), as pure functions.
+
+Given an ensemble ``{Q_m}_{m=1..M}`` and, for one transition ``(s, a, r, s')``, the heads'
+next values ``v_m = max_a' Q_m(s', a')``, the optimistic Bellman equation (OBE, eq. 7.4) is
+
+    Q(s, a) = r + (1 / eta) log( (1/M) sum_m exp(eta gamma v_m) )        (eta != 0)
+    Q(s, a) = r + gamma (1/M) sum_m v_m                                    (eta == 0),
+
+the value of the belief ``b = softmax(eta gamma v)`` (eq. 7.3) that maximises the expected
+next value minus ``KL(b || uniform) / eta`` (Problem 1). Written as the ordinary ensemble-mean
+target plus a bonus (eq. 7.6-7.7),
+
+    Q(s, a) = r + gamma mean_m v_m + U,
+    U = (1 / eta) log mean_m exp(eta gamma (v_m - mean_k v_k))  >= 0   (Jensen, eta > 0),
+
+and for small ``eta`` the bonus is ``U = eta gamma^2 Var_m(v_m) / 2 + O(eta^2)`` (the cumulant
+expansion of eq. 7.8; the leading term printed there, ``eta gamma M_2``, lacks the factor
+``gamma / 2``). ``U`` is computed from the centred values (a cumulant series or
+``log1p(mean(expm1(.)))`` where they are small, ``logsumexp`` where they are large), so that
+it keeps its relative accuracy for any ``eta`` and is exactly 0 when all heads agree.
+
+**Explicit exploration** (eq. 7.9-7.13). The ensemble is split into an exploration head
+``Q_E`` and ``K`` ordinary heads ``Q~_k``, each optimistic head being ``Q_k = Q~_k + Q_E``.
+The ordinary heads follow the unbiased ensemble equation (eq. 7.9-7.10),
+
+    Q~_k(s, a) = r + gamma (1/K) sum_j max_a' Q~_j(s', a'),
+
+and applying the OBE (eq. 7.4) to the optimistic heads over the same ``K`` members gives,
+with ``w_j = max_a' (Q~_j + Q_E)(s', a')`` and ``v_j = max_a' Q~_j(s', a')``,
+
+    Q_E(s, a) = Q_k(s, a) - Q~_k(s, a)
+              = (1 / eta) log( (1/K) sum_j exp(eta gamma w_j) ) - gamma (1/K) sum_j v_j
+              = gamma (mean_j w_j - mean_j v_j) + U(w).
+
+This is the exploration head's target, a Bellman equation for ``Q_E`` with the intrinsic
+reward ``U(w)`` and no extrinsic reward. The printed eq. 7.11, 7.13 and Definition 14 garble
+it: the average runs over the ``K = M - 1`` ordinary heads (dividing by ``M`` would give a
+non-zero target when all heads agree and ``Q_E = 0``), ``gamma`` multiplies the whole
+``max_a' (Q~_j + Q_E)``, and Definition 14's ``r_t`` belongs to the ordinary heads only
+(``Q~ + Q_E`` would count it twice). With all heads equal and ``Q_E = 0`` the target is
+exactly 0.
+
+**Adaptive eta** (Problem 2, eq. 7.14-7.15): the constraint ``KL(b || uniform) <= iota_max``
+per transition is enforced by counting the fraction ``rho`` of violated constraints and
+setting ``eta <- eta / (0.5 + 10 rho)``.
+
+Shapes: ``[...]`` is any batch shape; ``gamma`` is a float or a tensor of shape ``[...]``
+(e.g. ``gamma * (1 - terminated)``), so that a terminal transition's target is its reward.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "belief_kl",
+    "exploration_target",
+    "optimistic_bonus",
+    "optimistic_target",
+    "update_eta",
+]
+
+# regimes of |eta gamma (v_m - mean v)|: cumulant series, then log1p/expm1, then logsumexp
+_CUMULANT_RANGE = 1e-3
+_SERIES_RANGE = 0.5
+
+
+def optimistic_bonus(next_values: Tensor, gamma: float | Tensor, eta: float) -> Tensor:
+    """The exploration bonus ``U`` of eq. 7.7: ``[...]`` from ``next_values [..., M]``.
+
+    ``U = (1/eta) log mean_m exp(eta gamma v_m) - gamma mean_m v_m``; 0 for ``eta = 0``,
+    ``>= 0`` for ``eta > 0`` (``<= 0`` for a pessimistic ``eta < 0``).
+    """
+    eta = _check_eta(eta)
+    _check_values(next_values, "next_values")
+    if eta == 0.0:
+        return torch.zeros_like(next_values[..., 0])
+    scaled = _scale(next_values, gamma)  # [..., M] gamma v_m
+    centred = eta * (scaled - scaled.mean(-1, keepdim=True))  # [..., M]
+    return _log_mean_exp_of_centred(centred) / eta
+
+
+def optimistic_target(reward: Tensor, next_values: Tensor, gamma: float | Tensor,
+                      eta: float) -> Tensor:
+    """The OBE target of eq. 7.4: ``reward [...]`` and ``next_values [..., M]`` -> ``[...]``.
+
+    ``eta = 0`` gives the ensemble-mean target ``reward + gamma mean_m next_values``.
+    """
+    _check_values(next_values, "next_values")
+    if reward.shape != next_values.shape[:-1]:
+        raise ValueError(f"reward has shape {tuple(reward.shape)}, expected the batch shape "
+                         f"{tuple(next_values.shape[:-1])} of next_values")
+    mean = _scale(next_values, gamma).mean(-1)  # [...]
+    return reward + mean + optimistic_bonus(next_values, gamma, eta)
+
+
+def exploration_target(next_q: Tensor, next_q_e: Tensor, gamma: float | Tensor,
+                       eta: float) -> Tensor:
+    """The exploration head's target (eq. 7.11, first term of eq. 7.13, derived above).
+
+    Args:
+        next_q: ``[..., K, A]`` the ``K`` ordinary heads' ``Q~_k(s', .)``.
+        next_q_e: ``[..., A]`` the exploration head's ``Q_E(s', .)``.
+        gamma: discount, a float or ``[...]``.
+        eta: the optimism temperature.
+
+    Returns:
+        ``[...]``: ``gamma (mean_k w_k - mean_k v_k) + U(w)`` with
+        ``w_k = max_a (Q~_k + Q_E)(s', a)`` and ``v_k = max_a Q~_k(s', a)``.
+    """
+    if next_q.dim() < 2 or next_q_e.shape != next_q.shape[:-2] + next_q.shape[-1:]:
+        raise ValueError(f"next_q must be [..., K, A] and next_q_e [..., A]; got "
+                         f"{tuple(next_q.shape)} and {tuple(next_q_e.shape)}")
+    optimistic = (next_q + next_q_e.unsqueeze(-2)).amax(-1)  # [..., K] w_k
+    unbiased = next_q.amax(-1)  # [..., K] v_k
+    propagated = _scale(optimistic - unbiased, gamma).mean(-1)  # [...]
+    return propagated + optimistic_bonus(optimistic, gamma, eta)
+
+
+def belief_kl(next_values: Tensor, gamma: float | Tensor, eta: float) -> Tensor:
+    """``KL(b || uniform)`` of the OBE's belief ``b = softmax(eta gamma v)`` (eq. 7.3, 7.14).
+
+    ``next_values [..., M]`` -> ``[...]``, in ``[0, log M]``; 0 for ``eta = 0``.
+    """
+    eta = _check_eta(eta)
+    _check_values(next_values, "next_values")
+    log_belief = torch.log_softmax(eta * _scale(next_values, gamma), dim=-1)  # [..., M]
+    kl = (log_belief.exp() * (log_belief + math.log(next_values.shape[-1]))).sum(-1)
+    return kl.clamp_min(0.0)
+
+
+def update_eta(eta: float, violation_ratio: float) -> float:
+    """Eq. 7.15: ``eta / (0.5 + 10 rho)`` for the fraction ``rho`` of violated KL constraints.
+
+    ``rho = 0.05`` keeps ``eta``; fewer violations raise it (at most doubling it), more lower it.
+    """
+    if not (math.isfinite(eta) and eta > 0):
+        raise ValueError(f"eta must be finite and > 0 to be adapted, got {eta}")
+    if not 0.0 <= violation_ratio <= 1.0:
+        raise ValueError(f"violation_ratio must be in [0, 1], got {violation_ratio}")
+    return eta / (0.5 + 10.0 * violation_ratio)
+
+
+def _log_mean_exp_of_centred(centred: Tensor) -> Tensor:
+    """``log mean_m exp(x_m)`` over the last axis of ``x`` whose mean is 0: ``[..., M] -> [...]``.
+
+    Three regimes, each accurate to about 1e-11 relative in float64: for a spread below
+    ``1e-3`` the cumulant series ``k2/2 + k3/6 + k4/24 + k5/120`` (central moments, so rounding
+    left in the mean does not count); below ``0.5`` ``log1p(mean(expm1(x)))``; above, the
+    ``logsumexp``. The plain ``logsumexp(x) - log M`` would lose the bonus in rounding for a
+    small ``eta``.
+    """
+    centred = centred - centred.mean(-1, keepdim=True)  # [..., M]
+    spread = centred.abs().amax(-1)  # [...]
+    tiny = centred.clamp(-_CUMULANT_RANGE, _CUMULANT_RANGE)
+    m2, m3, m4, m5 = ((tiny**k).mean(-1) for k in (2, 3, 4, 5))
+    cumulants = m2 / 2 + m3 / 6 + (m4 - 3 * m2**2) / 24 + (m5 - 10 * m3 * m2) / 120
+    small = centred.clamp(-_SERIES_RANGE, _SERIES_RANGE)
+    series = torch.log1p(torch.expm1(small).mean(-1))
+    general = torch.logsumexp(centred, dim=-1) - math.log(centred.shape[-1])
+    value = torch.where(spread < _CUMULANT_RANGE, cumulants,
+                        torch.where(spread < _SERIES_RANGE, series, general))
+    return value.clamp_min(0.0)
+
+
+def _scale(values: Tensor, gamma: float | Tensor) -> Tensor:
+    """``gamma * values`` with ``gamma`` a float or of the batch shape ``values.shape[:-1]``."""
+    gamma = torch.as_tensor(gamma, dtype=values.dtype, device=values.device)
+    if gamma.dim() == 0:
+        return gamma * values
+    if gamma.shape != values.shape[:-1]:
+        raise ValueError(f"gamma has shape {tuple(gamma.shape)}, expected a float or the batch "
+                         f"shape {tuple(values.shape[:-1])}")
+    return gamma.unsqueeze(-1) * values
+
+
+def _check_eta(eta: float) -> float:
+    eta = float(eta)
+    if not math.isfinite(eta):
+        raise ValueError(f"eta must be finite, got {eta}")
+    return eta
+
+
+def _check_values(values: Tensor, name: str) -> None:
+    if values.dim() < 1 or values.shape[-1] < 1:
+        raise ValueError(f"{name} must be [..., M] with M >= 1 heads, got {tuple(values.shape)}")

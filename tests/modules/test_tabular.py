@@ -1,0 +1,164 @@
+"""Tabular agents of modules/tabular.py: exact updates, Theorem 9, acting, voting, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from modules.odqn import exploration_target
+from modules.tabular import (
+    OptimisticQLearning,
+    QLearning,
+    bootstrapped_q_learning,
+    majority_vote,
+    optimistic_init_q_learning,
+    optimistic_q_learning,
+    q_learning,
+)
+
+
+def t(values) -> torch.Tensor:
+    return torch.tensor(values, dtype=torch.float64)
+
+
+def one(value: int) -> torch.Tensor:
+    return torch.tensor([value])
+
+
+def test_q_learning_update_hand_computed() -> None:
+    tables = t([[[[0.0, 1.0], [2.0, -1.0]]]])  # [R=1, M=1, S=2, A=2]
+    agent = QLearning(tables, lr=0.5, gamma=0.9, generator=torch.Generator().manual_seed(0))
+    agent.update(one(0), one(1), t([1.0]), one(1), torch.tensor([False]))
+    # Q(0, 1) = 0.5 * 1 + 0.5 * (1 + 0.9 * max(2, -1)) = 1.9
+    assert agent.tables[0, 0, 0, 1].item() == pytest.approx(1.9, abs=1e-15)
+    agent.update(one(1), one(0), t([3.0]), one(0), torch.tensor([True]))
+    # terminated: no bootstrap, Q(1, 0) = 0.5 * 2 + 0.5 * 3
+    assert agent.tables[0, 0, 1, 0].item() == pytest.approx(2.5, abs=1e-15)
+    assert agent.tables[0, 0, 0, 0].item() == 0.0 and agent.tables[0, 0, 1, 1].item() == -1.0
+
+
+def test_bootstrapped_tables_each_follow_their_own_target() -> None:
+    tables = t([[[[0.0, 0.0], [1.0, 5.0]], [[0.0, 0.0], [4.0, 2.0]]]])  # [1, M=2, 2, 2]
+    agent = QLearning(tables, lr=1.0, gamma=0.5, generator=torch.Generator().manual_seed(0))
+    agent.update(one(0), one(0), t([1.0]), one(1), torch.tensor([False]))
+    assert agent.tables[0, :, 0, 0].tolist() == [1.0 + 0.5 * 5.0, 1.0 + 0.5 * 4.0]
+
+
+def test_oql_update_hand_computed() -> None:
+    # table 0 is Q_E; ordinary heads 1 and 2
+    q_e = [[0.0, 0.0], [0.5, 0.0]]
+    head_1 = [[1.0, 2.0], [0.0, 1.0]]
+    head_2 = [[3.0, -1.0], [1.0, 0.0]]
+    tables = t([[q_e, head_1, head_2]])  # [1, 3, S=2, A=2]
+    agent = OptimisticQLearning(tables.clone(), eta=1.0, lr=0.25, gamma=1.0 - 1e-12,
+                                generator=torch.Generator().manual_seed(0))
+    gamma = agent.gamma
+    agent.update(one(0), one(0), t([2.0]), one(1), torch.tensor([False]))
+    unbiased = 2.0 + gamma * (1.0 + 1.0) / 2  # r + gamma mean_k max_a Q~_k(s')
+    assert agent.tables[0, 1, 0, 0].item() == pytest.approx(0.75 * 1.0 + 0.25 * unbiased,
+                                                            abs=1e-13)
+    assert agent.tables[0, 2, 0, 0].item() == pytest.approx(0.75 * 3.0 + 0.25 * unbiased,
+                                                            abs=1e-13)
+    # w = (max(0.5, 1), max(1.5, 0)) = (1, 1.5), v = (1, 1)
+    bonus = math.log((math.exp(gamma * 1.0) + math.exp(gamma * 1.5)) / 2) - gamma * 1.0
+    assert agent.tables[0, 0, 0, 0].item() == pytest.approx(0.25 * bonus, abs=1e-12)
+    expected = exploration_target(tables[:, 1:, 1], tables[:, 0, 1], gamma, 1.0)
+    assert agent.tables[0, 0, 0, 0].item() == pytest.approx(0.25 * expected.item(), abs=1e-15)
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_theorem_9_central_moments_scale_by_one_minus_alpha_to_the_n(order: int) -> None:
+    agent = optimistic_q_learning(6, 3, num_tables=8, runs=4, seed=order, lr=0.3)
+    agent.tables[:, 0] = torch.rand(4, 6, 3, generator=torch.Generator().manual_seed(9))
+
+    def moment() -> torch.Tensor:  # [R] n-th central moment of cell (2, 1) over the heads
+        cell = agent.tables[:, 1:, 2, 1]  # [R, M-1]
+        return ((cell - cell.mean(-1, keepdim=True)) ** order).mean(-1)
+
+    before = moment()
+    for step in range(3):
+        agent.update(torch.full((4,), 2), torch.ones(4, dtype=torch.long),
+                     t([0.0, 1.0, -1.0, 0.5]), torch.tensor([0, 3, 2, 5]),
+                     torch.tensor([False, False, True, False]))
+        torch.testing.assert_close(moment(), before * 0.7 ** (order * (step + 1)),
+                                   rtol=1e-9, atol=1e-14)
+
+
+def test_oql_with_identical_heads_and_zero_q_e_is_q_learning() -> None:
+    generator = torch.Generator().manual_seed(3)
+    single = 2.0 * torch.randn(1, 1, 5, 2, generator=generator, dtype=torch.float64)
+    tables = torch.cat([torch.zeros_like(single), single.expand(1, 4, 5, 2)], dim=1)
+    oql = OptimisticQLearning(tables, eta=10.0, generator=torch.Generator().manual_seed(0))
+    ql = QLearning(single.clone(), generator=torch.Generator().manual_seed(0))
+    for state, action, reward, next_state in [(0, 1, 1.0, 2), (2, 0, 0.0, 4), (4, 1, 2.0, 0)]:
+        for agent in (oql, ql):
+            agent.update(one(state), one(action), t([reward]), one(next_state),
+                         torch.tensor([False]))
+    assert torch.equal(oql.tables[:, 0], torch.zeros(1, 5, 2))
+    for head in range(1, 5):
+        torch.testing.assert_close(oql.tables[:, head], ql.tables[:, 0], rtol=0, atol=1e-14)
+
+
+def test_runs_are_independent_and_match_single_runs() -> None:
+    batched = bootstrapped_q_learning(4, 2, num_tables=3, runs=3, seed=5)
+    singles = [QLearning(batched.tables[r:r + 1].clone(),
+                         generator=torch.Generator().manual_seed(0)) for r in range(3)]
+    transitions = [(0, 1, 1.0, 2), (3, 0, -1.0, 1), (2, 1, 0.5, 3)]  # (s, a, r, s') per run
+    states, actions, rewards, next_states = zip(*transitions, strict=True)
+    batched.update(torch.tensor(states), torch.tensor(actions), t(rewards),
+                   torch.tensor(next_states), torch.zeros(3, dtype=torch.bool))
+    for run, (state, action, reward, next_state) in enumerate(transitions):
+        singles[run].update(one(state), one(action), t([reward]), one(next_state),
+                            torch.tensor([False]))
+        torch.testing.assert_close(batched.tables[run], singles[run].tables[0], rtol=0, atol=0)
+
+
+def test_acting_greedy_epsilon_and_random_ties() -> None:
+    agent = q_learning(3, 4, runs=2, seed=0, epsilon=0.0)
+    agent.tables[:] = t([0.0, 5.0, 1.0, 2.0])
+    assert agent.act(torch.tensor([0, 2])).tolist() == [1, 1]
+    tied = optimistic_init_q_learning(2, 4, init_value=1.0, runs=4000, seed=1, epsilon=0.0)
+    counts = torch.bincount(tied.act(torch.zeros(4000, dtype=torch.long)), minlength=4)
+    assert (counts > 850).all() and (counts < 1150).all()  # uniform: 1000 +- 4.7 sd
+    explorer = q_learning(2, 4, runs=4000, seed=2, epsilon=1.0)
+    explorer.tables[:] = t([0.0, 9.0, 0.0, 0.0])
+    counts = torch.bincount(explorer.act(torch.zeros(4000, dtype=torch.long)), minlength=4)
+    assert (counts > 850).all() and (counts < 1150).all()
+
+
+def test_heads_act_per_episode_and_oql_acts_optimistically() -> None:
+    agent = optimistic_q_learning(1, 3, num_tables=3, runs=1, seed=0, epsilon=0.0)
+    agent.tables[0, 0, 0] = t([0.0, 0.0, 10.0])  # Q_E favours action 2
+    agent.tables[0, 1, 0] = t([1.0, 0.0, 0.0])
+    agent.tables[0, 2, 0] = t([0.0, 1.0, 0.0])
+    seen_heads = set()
+    for _ in range(20):
+        agent.begin_episode()
+        seen_heads.add(agent.head.item())
+        assert agent.act(torch.tensor([0])).item() == 2
+    assert seen_heads == {1, 2}  # Q_E never acts alone
+
+
+def test_majority_vote_of_the_ordinary_heads() -> None:
+    q = t([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 3.0, 0.0]]])  # heads vote 0, 1, 1
+    assert majority_vote(q, torch.Generator().manual_seed(0)).tolist() == [1]
+    agent = optimistic_q_learning(1, 3, num_tables=4, seed=0)
+    agent.tables[0, 0, 0] = t([0.0, 0.0, 100.0])  # Q_E does not vote
+    agent.tables[0, 1:, 0] = q[0]
+    assert agent.greedy_action(torch.tensor([0])).tolist() == [1]
+
+
+def test_errors_name_the_problem() -> None:
+    with pytest.raises(ValueError, match="tables must be"):
+        QLearning(torch.zeros(2, 3), generator=torch.Generator())
+    with pytest.raises(ValueError, match="lr must be in"):
+        q_learning(2, 2, lr=0.0)
+    with pytest.raises(ValueError, match="gamma must be in"):
+        q_learning(2, 2, gamma=1.0)
+    with pytest.raises(ValueError, match="needs more than 1 tables"):
+        optimistic_q_learning(2, 2, num_tables=1)
+    agent = q_learning(3, 2, runs=2)
+    with pytest.raises(ValueError, match=r"state must have shape \[2\]"):
+        agent.update(one(0), one(0), t([0.0]), one(1), torch.tensor([False]))

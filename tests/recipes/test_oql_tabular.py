@@ -1,0 +1,76 @@
+"""recipes/oql_tabular.py: evaluation values, outputs, determinism, learning, config errors."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+import torch
+
+from modules.tabular import q_learning
+from pipeline.config import ConfigError
+from pipeline.finite_mdp import chain_env
+from recipes import oql_tabular
+
+RIGHT = 1
+
+
+def run_recipe(tmp_path, *args: str) -> pd.DataFrame:
+    return oql_tabular.main(["--out", str(tmp_path), "--no-progress", *args])
+
+
+def test_greedy_evaluation_of_a_known_policy() -> None:
+    # 5-chain, episodes of 5 + 9 = 14 steps from s2: three moves right reach s5 (reward 1),
+    # then 11 more steps there: return 12. Moving left: s1 every step, 14 / 1000.
+    env = chain_env(5, batch_size=2, seed=0)
+    agent = q_learning(5, 2, runs=2, seed=0)
+    agent.tables.zero_()
+    agent.tables[0, 0, :, RIGHT] = 1.0
+    agent.tables[1, 0, :, 1 - RIGHT] = 1.0
+    returns = oql_tabular.evaluate(agent, env, episodes=2)
+    torch.testing.assert_close(returns, torch.tensor([12.0, 14 / 1000], dtype=torch.float64))
+
+
+def test_outputs_and_their_shapes(tmp_path) -> None:
+    metrics = run_recipe(tmp_path, "--preset", "smoke")
+    assert metrics["step"].tolist() == [200, 400]
+    for algo in oql_tabular.ALGOS:
+        for column in (f"eval/{algo}/return_mean", f"train/{algo}/return_mean",
+                       f"train/{algo}/found_max"):
+            assert metrics[column].notna().all()
+    returns = pd.read_csv(tmp_path / "eval_returns.csv")
+    assert len(returns) == 4 * 2 * 4  # algos x evaluations x runs
+    first_max = pd.read_csv(tmp_path / "first_max_reward.csv")
+    assert list(first_max.columns) == ["algo", "run", "step"] and len(first_max) == 16
+    found = first_max.groupby("algo")["step"].apply(lambda s: s.notna().mean())
+    final = metrics.iloc[-1]
+    for algo in oql_tabular.ALGOS:
+        assert found[algo] == pytest.approx(final[f"train/{algo}/found_max"])
+    assert (tmp_path / "learning_curves.png").is_file()
+    assert (tmp_path / "first_max_reward.png").is_file()
+
+
+def test_same_seed_same_metrics(tmp_path) -> None:
+    first = run_recipe(tmp_path / "a", "--preset", "smoke", "--env", "taxi", "--steps", "400")
+    second = run_recipe(tmp_path / "b", "--preset", "smoke", "--env", "taxi", "--steps", "400")
+    columns = [c for c in first.columns if not c.startswith("time/")]
+    pd.testing.assert_frame_equal(first[columns], second[columns])
+
+
+def test_oql_finds_the_far_reward_of_a_short_chain(tmp_path) -> None:
+    # 4-chain (start s2, reward 1 two moves right): measured 27 of 32 runs within 600 steps
+    metrics = run_recipe(tmp_path, "--chain-length", "4", "--seeds", "32", "--steps", "600",
+                         "--eval-every", "600", "--algos", "oql")
+    assert metrics["train/oql/found_max"].iloc[-1] >= 0.75
+
+
+def test_config_errors_name_the_problem(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="unknown algos"):
+        oql_tabular.OQLTabularConfig(algos=("ql", "dqn"))
+    with pytest.raises(ConfigError, match="multiple of eval_every"):
+        oql_tabular.OQLTabularConfig(steps=1500, eval_every=1000)
+    with pytest.raises(ConfigError, match="distinct"):
+        oql_tabular.OQLTabularConfig(algos=("ql", "ql"))
+    assert oql_tabular.OQLTabularConfig(env="taxi").budget == 100_000
+    run_recipe(tmp_path, "--preset", "smoke")
+    with pytest.raises(ConfigError, match="writes no checkpoint"):
+        run_recipe(tmp_path, "--preset", "smoke", "--resume")
