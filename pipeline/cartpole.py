@@ -20,6 +20,7 @@ from pipeline.envs import make_env
 
 ENV_NAME = "dmc:cartpole/balance"
 EPISODE_STEPS = 1000  # dm_control's time limit of the task (10 s at 0.01 s per step)
+RAIL_LIMIT = 1.8  # the slider joint's range in dm_control's cartpole.xml
 
 
 def pole_angle(observation: np.ndarray) -> float:
@@ -29,10 +30,15 @@ def pole_angle(observation: np.ndarray) -> float:
 
 
 def cartpole_random_agent(num_samples: int, *, seed: int,
-                          max_angle_deg: float = 3.0) -> TensorDict:
+                          max_angle_deg: float = 3.0, cart_range: float = 0.0) -> TensorDict:
     """``num_samples`` transitions of a uniform random force in [-1, 1] from dm_control's
     near-upright resets, each episode cut after the first step whose pole angle exceeds
     ``max_angle_deg`` (or at the task's time limit).
+
+    With ``cart_range > 0`` each episode's cart starts uniformly in ``[-cart_range,
+    cart_range]`` instead of dm_control's ``[-0.1, 0.1]`` (pole and velocities as dm_control
+    draws them), so that the data show the reward's fall with the cart's distance from the
+    centre.
 
     Observations are ``make_env(ENV_NAME)``'s (cart position, cos and sin of the pole angle,
     then the two velocities; float32). The cut is recorded as ``terminated``: the data stop
@@ -43,7 +49,8 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
     the data where the sample budget runs out.
 
     Raises:
-        ValueError: if ``num_samples`` < 2 or ``max_angle_deg`` <= 0.
+        ValueError: if ``num_samples`` < 2, ``max_angle_deg`` <= 0 or ``cart_range`` is
+            outside ``[0, 1.8)`` (the rail's limits).
     """
     from dm_control import suite  # imported here: dm_control takes a while to import
 
@@ -51,6 +58,8 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
         raise ValueError(f"num_samples must be >= 2, got {num_samples}")
     if max_angle_deg <= 0:
         raise ValueError(f"max_angle_deg must be > 0, got {max_angle_deg}")
+    if not 0 <= cart_range < RAIL_LIMIT:
+        raise ValueError(f"cart_range must be in [0, {RAIL_LIMIT}), got {cart_range}")
     env = suite.load("cartpole", "balance", task_kwargs={"random": seed})
     rng = np.random.default_rng(seed)
     max_angle = math.radians(max_angle_deg)
@@ -59,6 +68,10 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
     episode = 0
     while len(observations) < num_samples:
         time_step = env.reset()
+        if cart_range > 0:
+            with env.physics.reset_context():
+                env.physics.named.data.qpos["slider"] = rng.uniform(-cart_range, cart_range)
+            time_step = time_step._replace(observation=env.task.get_observation(env.physics))
         observation = _flat(time_step.observation)
         while len(observations) < num_samples:
             action = rng.uniform(-1.0, 1.0, size=1)

@@ -11,6 +11,12 @@ picks bandwidths fit for one dimension, too narrow for the product kernel over f
 the thesis's unit factors the return fell to ~500). Evaluation: ``eval_episodes`` greedy 1000-step
 episodes of ``dmc:cartpole/balance`` (dm_control's return, at most 1000).
 
+``cart_range`` starts the data's episodes with the cart anywhere in ``[-cart_range,
+cart_range]`` instead of dm_control's ``[-0.1, 0.1]``, so that the data show the reward fall
+off-centre (at 3000 transitions, seeds 0-4, ``cart_range=0.5``: median return 978.5 after 500
+updates, every seed >= 960, but 669.7 after 2000, below the default data's 714.7; 1.5 spreads
+the data too thin: 135.9 on seed 0).
+
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
 ``train/return_estimate``) and ``learning_curve.png``. Return against dataset size over
 seeds, with the sweep::
@@ -52,6 +58,8 @@ RECIPE = "recipes.nopg_cartpole"
 class NOPGCartPoleConfig(RecipeConfig):
     dataset_size: int = param(3000, "Random-agent transitions.")
     max_angle_deg: float = param(3.0, "Episodes of the data are cut past this pole angle.")
+    cart_range: float = param(0.0, "Data episodes start with the cart uniform in "
+                                   "+-cart_range (0: dm_control's +-0.1).")
     policy: Literal["deterministic", "stochastic"] = param("deterministic",
                                                           "NOPG-D or NOPG-S.")
     gamma: float = param(0.99, "Discount factor (Table B.5).")
@@ -96,7 +104,8 @@ def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     data = cartpole_random_agent(config.dataset_size, seed=config.seed,
-                                 max_angle_deg=config.max_angle_deg)
+                                 max_angle_deg=config.max_angle_deg,
+                                 cart_range=config.cart_range)
     actor, greedy = nopg_actor(5, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.policy == "stochastic")
     loss = NOPGLoss(actor, gamma=config.gamma,

@@ -35,6 +35,19 @@ def test_random_agent_is_reproducible_and_refuses_bad_arguments():
         cartpole_random_agent(1, seed=0)
     with pytest.raises(ValueError, match="max_angle_deg must be > 0"):
         cartpole_random_agent(10, seed=0, max_angle_deg=0.0)
+    with pytest.raises(ValueError, match=r"cart_range must be in \[0, 1.8\)"):
+        cartpole_random_agent(10, seed=0, cart_range=2.0)
+
+
+def test_cart_range_spreads_the_episode_starts():
+    default = cartpole_random_agent(1000, seed=0)
+    wide = cartpole_random_agent(1000, seed=0, cart_range=0.5)
+    starts = wide["observation"][torch.cat([torch.tensor([True]),
+                                            wide["episode"][1:] != wide["episode"][:-1]]), 0]
+    assert bool((starts.abs() <= 0.5).all()) and starts.abs().max() > 0.3
+    assert default["observation"][:, 0].abs().max() < 0.3
+    # the reward's centred term falls with the cart's distance: the wide data see it
+    assert wide["next", "reward"].min() < default["next", "reward"].min()
 
 
 def test_observations_are_laid_out_as_the_evaluation_env_lays_them_out():
