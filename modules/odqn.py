@@ -1,4 +1,4 @@
-"""The optimistic Bellman equation over a Q ensemble (thesis chapter 7), as pure functions.
+"""The optimistic Bellman equation over a Q ensemble (thesis chapter 7): operators and ODQNLoss.
 
 Given an ensemble ``{Q_m}_{m=1..M}`` and, for one transition ``(s, a, r, s')``, the heads'
 next values ``v_m = max_a' Q_m(s', a')``, the optimistic Bellman equation (OBE, eq. 7.4) is
@@ -46,16 +46,29 @@ setting ``eta <- eta / (0.5 + 10 rho)``.
 
 Shapes: ``[...]`` is any batch shape; ``gamma`` is a float or a tensor of shape ``[...]``
 (e.g. ``gamma * (1 - terminated)``), so that a terminal transition's target is its reward.
+
+:class:`ODQNLoss` wires these operators into a TorchRL loss over an ensemble Q-network
+(eq. 7.13, Algorithm 3); ``modules.tabular`` uses them for OQL and ``modules.bdqn`` holds the
+ensemble without an exploration head.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictParams
+from tensordict.utils import NestedKey
 from torch import Tensor
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import distance_loss
+
+from modules.ensembles import action_values_of, ensemble_action_values, masked_head_loss
 
 __all__ = [
+    "ODQNLoss",
     "belief_kl",
     "exploration_target",
     "optimistic_bonus",
@@ -187,3 +200,138 @@ def _check_eta(eta: float) -> float:
 def _check_values(values: Tensor, name: str) -> None:
     if values.dim() < 1 or values.shape[-1] < 1:
         raise ValueError(f"{name} must be [..., M] with M >= 1 heads, got {tuple(values.shape)}")
+
+
+class ODQNLoss(LossModule):
+    """Optimistic DQN (eq. 7.13, Algorithm 3): an ensemble with an exploration head.
+
+    The value network writes ``action_value [B, M, A]`` from ``observation``; head 0 is the
+    exploration head ``Q_E`` and heads ``1..M-1`` are the ``K = M - 1`` ordinary heads
+    (e.g. :class:`modules.ensembles.EnsembleQNetwork` with ``exploration_head=True``). With
+    target-network values ``Q^T`` at the next state and ``d = gamma (1 - terminated)``,
+
+        loss_ordinary    = mean_b sum_k mask_bk l(r + d max_a' Q^T_k(s', a') - Q_k(s, a))
+        loss_exploration = mean_b l(exploration_target(Q^T_{1..K}(s'), Q^T_E(s'), d, eta)
+                                    - Q_E(s, a)),
+
+    the second term of eq. 7.13 being bootstrapped DQN on each ordinary head with its
+    Bernoulli(p) mask ``bootstrap_mask [B, K]`` (a head whose mask is 0 for a sample gets no
+    gradient from it), the first the exploration target derived in this module's docstring.
+    ``l`` is the squared error (``"l2"``, Acrobot) or Huber (``"smooth_l1"``, Taxi).
+
+    **eta.** With ``adaptive_eta=True`` (Problem 2) every forward counts, for each sample,
+    whether the belief over the optimistic heads ``w_k = max_a' (Q^T_k + Q^T_E)(s', a')``
+    breaks ``KL(b || uniform) <= iota_max`` (eq. 7.14); :meth:`adapt_eta`, called with each
+    target-network update (every C updates, as in Algorithm 3), sets
+    ``eta <- eta / (0.5 + 10 rho)`` from the fraction ``rho`` of violated constraints over all
+    minibatches since the previous call (eq. 7.15) and restarts the count. With
+    ``adaptive_eta=False`` eta stays fixed (Problem 1, the regularised version). ``eta`` and
+    the counts are buffers: they are in the state dict and checkpoints.
+
+    Keys read (remap with ``set_keys``): ``observation``, ``action`` (one-hot ``[B, A]`` or,
+    with ``action_space="categorical"``, an index), ``bootstrap_mask [B, K]``,
+    ``("next", "observation")``, ``("next", "reward") [B, 1]``,
+    ``("next", "terminated") [B, 1]``. Output: ``loss_ordinary``, ``loss_exploration`` and
+    detached diagnostics ``eta``, ``bonus_mean``, ``bonus_max`` (the bonus ``U`` of eq. 7.7
+    over the optimistic heads), ``kl_mean``, ``violation_ratio`` (this batch), ``q_e_mean``,
+    ``q_spread`` (mean standard deviation of the ordinary heads' ``Q(s, a)``).
+
+    Args:
+        value_network: a ``TensorDictModule`` writing ``action_value`` ``[B, M, A]``, M >= 2.
+        gamma: discount factor.
+        eta: the initial (or fixed) optimism temperature, > 0.
+        iota_max: the KL bound of Problem 2 (1 in the thesis's experiments).
+        adaptive_eta: adapt eta with eq. 7.14-7.15, or keep it fixed.
+        loss_function: ``"l2"``, ``"smooth_l1"`` or ``"l1"``.
+        action_space: ``"one_hot"`` or ``"categorical"``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of a transition; remap with ``set_keys``."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        action_value: NestedKey = "action_value"
+        bootstrap_mask: NestedKey = "bootstrap_mask"
+        reward: NestedKey = ("next", "reward")
+        terminated: NestedKey = ("next", "terminated")
+        next_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    out_keys = ["loss_ordinary", "loss_exploration"]
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(self, value_network: TensorDictModule, *, gamma: float, eta: float = 1.0,
+                 iota_max: float = 1.0, adaptive_eta: bool = True,
+                 loss_function: str = "l2", action_space: str = "one_hot") -> None:
+        super().__init__()
+        if not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if not (math.isfinite(eta) and eta > 0):
+            raise ValueError(f"eta must be finite and > 0, got {eta}")
+        if not iota_max > 0:
+            raise ValueError(f"iota_max must be > 0, got {iota_max}")
+        self.gamma, self.iota_max, self.adaptive_eta = gamma, iota_max, adaptive_eta
+        self.loss_function, self.action_space = loss_function, action_space
+        self.register_buffer("eta", torch.tensor(float(eta), dtype=torch.float64))
+        self.register_buffer("violations", torch.zeros((), dtype=torch.long))
+        self.register_buffer("constraints", torch.zeros((), dtype=torch.long))
+        self.convert_to_functional(value_network, "value_network", create_target_params=True)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: the targets are computed in :meth:`forward`."""
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        keys = self.tensor_keys
+        q = ensemble_action_values(self, tensordict, keys.observation, self.value_network_params)
+        q_taken = action_values_of(q, tensordict.get(keys.action), self.action_space)  # [B, M]
+        with torch.no_grad():
+            next_q = ensemble_action_values(self, tensordict, keys.next_observation,
+                                    self.target_value_network_params)  # [B, M, A]
+            ordinary, exploration = next_q[:, 1:], next_q[:, 0]  # [B, K, A], [B, A]
+            reward = tensordict.get(keys.reward).reshape(-1).to(q.dtype)  # [B]
+            terminated = tensordict.get(keys.terminated).reshape(-1)
+            discount = self.gamma * (~terminated.bool()).to(q.dtype)  # [B]
+            eta = float(self.eta)
+            ordinary_target = reward.unsqueeze(-1) + discount.unsqueeze(-1) * ordinary.amax(-1)
+            bonus_target = exploration_target(ordinary, exploration, discount, eta)  # [B]
+            optimistic = (ordinary + exploration.unsqueeze(-2)).amax(-1)  # [B, K]
+            kl = belief_kl(optimistic, discount, eta)  # [B]
+            violated = kl > self.iota_max
+            self.violations += violated.sum()
+            self.constraints += violated.numel()
+            bonus = optimistic_bonus(optimistic, discount, eta)  # [B]
+        mask = tensordict.get(keys.bootstrap_mask)
+        loss_ordinary = masked_head_loss(q_taken[:, 1:], ordinary_target, mask,
+                                         self.loss_function)
+        loss_exploration = distance_loss(q_taken[:, 0], bonus_target, self.loss_function).mean()
+        return TensorDict({
+            "loss_ordinary": loss_ordinary,
+            "loss_exploration": loss_exploration,
+            "eta": self.eta.detach().clone(),
+            "bonus_mean": bonus.mean(),
+            "bonus_max": bonus.max(),
+            "kl_mean": kl.mean(),
+            "violation_ratio": violated.to(q.dtype).mean(),
+            "q_e_mean": q_taken[:, 0].detach().mean(),
+            "q_spread": q_taken[:, 1:].detach().std(-1).mean(),
+        }, batch_size=[])
+
+    def adapt_eta(self) -> float:
+        """Eq. 7.15 from the violations counted since the last call; returns the new eta.
+
+        Call it with each target-network update. Without counted constraints (no forward
+        since the last call) or with ``adaptive_eta=False`` eta is kept; the count restarts.
+        """
+        if self.adaptive_eta and int(self.constraints) > 0:
+            ratio = int(self.violations) / int(self.constraints)
+            self.eta.fill_(update_eta(float(self.eta), ratio))
+        self.violations.zero_()
+        self.constraints.zero_()
+        return float(self.eta)
+

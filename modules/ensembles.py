@@ -1,0 +1,224 @@
+"""Q-function ensembles for bootstrapped and optimistic DQN (thesis section 7.2.2).
+
+:class:`EnsembleQNetwork` evaluates ``M`` Q-heads in one vectorised call: every layer after an
+optional shared torso is an :class:`EnsembleLinear`, ``M`` independent weight matrices applied
+by one batched matrix product, so ``M`` heads cost one kernel launch per layer instead of
+``M``. Each head's weights are drawn independently (Glorot uniform, Table D.4), and with
+``exploration_head=True`` head 0 is the exploration head ``Q_E``, whose output layer starts at
+``exploration_init_scale`` times its Glorot draw with zero bias, so that ``Q_E ~ 0`` at first.
+
+Acting (Algorithm 3) and evaluating with an ensemble, on a ``TensorDict`` holding the heads'
+``action_value [*B, M, A]``:
+
+- :class:`EnsembleExplorationPolicy`: at the start of each episode (``is_init``, from TorchRL's
+  ``InitTracker``) draw an ordinary head ``i`` and, with probability ``chi``, the optimistic
+  flag ``psi``; act ``argmax_a Q_i(s, a) + psi Q_E(s, a)``. Without an exploration head this is
+  bootstrapped DQN's behaviour (a head per episode).
+- :class:`MajorityVotePolicy`: the greedy action most ordinary heads agree on (evaluation).
+
+Actions are written one-hot (``[*B, A]``), as TorchRL's ``QValueModule`` writes them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import distance_loss
+
+__all__ = [
+    "EnsembleExplorationPolicy",
+    "EnsembleLinear",
+    "EnsembleQNetwork",
+    "MajorityVotePolicy",
+    "action_values_of",
+    "ensemble_action_values",
+    "masked_head_loss",
+]
+
+
+class EnsembleLinear(nn.Module):
+    """``M`` independent linear layers: ``x [..., M, in] -> [..., M, out]`` in one ``einsum``.
+
+    Weights ``[M, in, out]`` drawn per head from Glorot's uniform distribution, biases 0.
+    """
+
+    def __init__(self, num_heads: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        if min(num_heads, in_features, out_features) < 1:
+            raise ValueError(f"num_heads, in_features and out_features must be >= 1, got "
+                             f"{(num_heads, in_features, out_features)}")
+        bound = math.sqrt(6.0 / (in_features + out_features))
+        self.weight = nn.Parameter(torch.empty(num_heads, in_features, out_features)
+                                   .uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.zeros(num_heads, out_features))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.einsum("...mi,mio->...mo", x, self.weight) + self.bias
+
+
+class EnsembleQNetwork(nn.Module):
+    """``M`` Q-heads: observation ``[..., D]`` -> ``action_value [..., M, A]``.
+
+    Args:
+        in_features: ``D``, or the torso's output width when a ``torso`` is given.
+        num_actions: ``A``.
+        num_heads: ``M`` (with an exploration head, head 0 is ``Q_E``).
+        hidden: widths of each head's hidden layers (ReLU).
+        torso: a module shared by all heads, applied first (e.g. a convolution).
+        exploration_head: make head 0 the exploration head ``Q_E`` (output starts near 0).
+        exploration_init_scale: factor on ``Q_E``'s initial output weights.
+    """
+
+    def __init__(self, in_features: int, num_actions: int, *, num_heads: int,
+                 hidden: Sequence[int] = (100,), torso: nn.Module | None = None,
+                 exploration_head: bool = False, exploration_init_scale: float = 1e-3) -> None:
+        super().__init__()
+        if num_heads < (2 if exploration_head else 1):
+            raise ValueError(f"num_heads must be >= {2 if exploration_head else 1} "
+                             f"(exploration_head={exploration_head}), got {num_heads}")
+        self.num_heads, self.num_actions = num_heads, num_actions
+        self.exploration_head = exploration_head
+        self.torso = torso
+        widths = [in_features, *hidden, num_actions]
+        self.layers = nn.ModuleList(EnsembleLinear(num_heads, w_in, w_out)
+                                    for w_in, w_out in zip(widths[:-1], widths[1:], strict=True))
+        if exploration_head:
+            with torch.no_grad():
+                self.layers[-1].weight[0] *= exploration_init_scale
+                self.layers[-1].bias[0] = 0.0
+
+    def forward(self, observation: Tensor) -> Tensor:
+        features = self.torso(observation) if self.torso is not None else observation
+        h = features.unsqueeze(-2).expand(*features.shape[:-1], self.num_heads,
+                                          features.shape[-1])  # [..., M, D]
+        for layer in self.layers[:-1]:
+            h = torch.relu(layer(h))
+        return self.layers[-1](h)  # [..., M, A]
+
+
+def action_values_of(action_value: Tensor, action: Tensor, action_space: str) -> Tensor:
+    """Each head's value of the taken action: ``[B, M, A]`` and the action -> ``[B, M]``.
+
+    ``action`` is one-hot ``[B, A]`` (``action_space="one_hot"``) or an index ``[B]`` /
+    ``[B, 1]`` (``"categorical"``).
+    """
+    if action_space == "one_hot":
+        if action.shape != action_value.shape[:1] + action_value.shape[-1:]:
+            raise ValueError(f"a one-hot action must have shape [B, A] = "
+                             f"{[action_value.shape[0], action_value.shape[-1]]}, got "
+                             f"{list(action.shape)}")
+        index = action.argmax(-1)
+    elif action_space == "categorical":
+        index = action.reshape(-1).long()
+        if index.shape[0] != action_value.shape[0]:
+            raise ValueError(f"a categorical action must have shape [B] or [B, 1] with "
+                             f"B = {action_value.shape[0]}, got {list(action.shape)}")
+    else:
+        raise ValueError(f"action_space must be 'one_hot' or 'categorical', got {action_space!r}")
+    expanded = index.view(-1, 1, 1).expand(-1, action_value.shape[1], 1)  # [B, M, 1]
+    return action_value.gather(-1, expanded).squeeze(-1)
+
+
+def masked_head_loss(prediction: Tensor, target: Tensor, mask: Tensor,
+                     loss_function: str) -> Tensor:
+    """``mean_b sum_m mask_bm loss(prediction_bm, target_bm)``: ``[B, M]`` each -> ``[]``.
+
+    A head whose mask is 0 for a sample gets no gradient from it (the bootstrap of Osband
+    et al.); ``loss_function`` is TorchRL's ``"l2"``, ``"smooth_l1"`` (Huber) or ``"l1"``.
+    """
+    if mask.shape != prediction.shape:
+        raise ValueError(f"bootstrap_mask must have shape {list(prediction.shape)} (one entry "
+                         f"per sample and head), got {list(mask.shape)}")
+    per_head = distance_loss(prediction, target, loss_function)  # [B, M]
+    return (mask.to(per_head.dtype) * per_head).sum(-1).mean()
+
+
+class EnsembleExplorationPolicy(nn.Module):
+    """Algorithm 3's behaviour: ``argmax_a Q_i(s, a) + psi Q_E(s, a)``, ``i`` and ``psi`` drawn
+    per episode.
+
+    Reads ``action_value [*B, M, A]`` and ``is_init [*B, 1]`` (episodes that start now), writes
+    a one-hot ``action [*B, A]``. With ``exploration_head=True`` head 0 is ``Q_E`` and ``i`` is
+    drawn from heads ``1..M-1``, ``psi = 1`` with probability ``chi``; otherwise ``i`` is drawn
+    from all heads and ``psi = 0`` (bootstrapped DQN). The drawn heads are part of the state
+    dict, so a checkpoint resumes mid-episode.
+    """
+
+    def __init__(self, *, exploration_head: bool, chi: float = 0.25, seed: int = 0) -> None:
+        super().__init__()
+        if not 0.0 <= chi <= 1.0:
+            raise ValueError(f"chi must be in [0, 1], got {chi}")
+        self.exploration_head, self.chi = exploration_head, chi
+        self.generator = torch.Generator().manual_seed(seed)
+        self.head = torch.empty(0, dtype=torch.long)  # [*B] drawn per episode
+        self.optimistic = torch.empty(0, dtype=torch.bool)  # [*B] psi
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = tensordict.get("action_value")  # [*B, M, A]
+        batch = q.shape[:-2]
+        restart = tensordict.get("is_init").reshape(batch).bool()
+        if self.head.shape != batch:
+            self.head = torch.zeros(batch, dtype=torch.long)
+            self.optimistic = torch.zeros(batch, dtype=torch.bool)
+            restart = torch.ones(batch, dtype=torch.bool)
+        first = 1 if self.exploration_head else 0
+        drawn = first + torch.randint(q.shape[-2] - first, batch, generator=self.generator)
+        self.head = torch.where(restart, drawn, self.head)
+        if self.exploration_head:
+            flip = torch.rand(batch, generator=self.generator) < self.chi
+            self.optimistic = torch.where(restart, flip, self.optimistic)
+        values = q.gather(-2, self.head[..., None, None].expand(*batch, 1, q.shape[-1]))
+        values = values.squeeze(-2)  # [*B, A]
+        if self.exploration_head:
+            values = values + self.optimistic.unsqueeze(-1) * q[..., 0, :]
+        return tensordict.set("action", _one_hot_argmax(values))
+
+    def get_extra_state(self) -> dict:
+        return {"generator": self.generator.get_state(), "head": self.head.clone(),
+                "optimistic": self.optimistic.clone()}
+
+    def set_extra_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.head, self.optimistic = state["head"].clone(), state["optimistic"].clone()
+
+
+class MajorityVotePolicy(nn.Module):
+    """The greedy action most ordinary heads agree on: ``action_value [*B, M, A]`` -> one-hot
+    ``action [*B, A]`` (ties to the lowest action index). Head 0 does not vote when it is the
+    exploration head."""
+
+    def __init__(self, *, exploration_head: bool) -> None:
+        super().__init__()
+        self.first = 1 if exploration_head else 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = tensordict.get("action_value")[..., self.first:, :]  # [*B, M', A]
+        votes = nn.functional.one_hot(q.argmax(-1), q.shape[-1]).sum(-2)  # [*B, A]
+        return tensordict.set("action", _one_hot_argmax(votes.to(q.dtype)))
+
+
+def _one_hot_argmax(values: Tensor) -> Tensor:
+    """One-hot (int64) of the argmax over the last axis: ``[*B, A] -> [*B, A]``."""
+    return nn.functional.one_hot(values.argmax(-1), values.shape[-1])
+
+
+def ensemble_action_values(loss: LossModule, tensordict: TensorDictBase,
+                           observation_key: NestedKey, params: TensorDictBase) -> Tensor:
+    """The loss's value network's ``action_value [B, M, A]`` at ``observation_key`` under
+    ``params`` (its own or its target parameters)."""
+    network = loss.value_network
+    inputs = TensorDict({network.in_keys[0]: tensordict.get(observation_key)},
+                        batch_size=tensordict.batch_size)
+    with params.to_module(network):
+        network(inputs)
+    q = inputs.get(loss.tensor_keys.action_value)
+    if q.dim() != 3:
+        raise ValueError(f"the value network must write {loss.tensor_keys.action_value!r} "
+                         f"with shape [B, M, A], got {list(q.shape)}")
+    return q

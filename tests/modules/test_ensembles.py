@@ -1,0 +1,137 @@
+"""modules/ensembles.py: the batched ensemble, action selection from heads, masked losses."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from modules.ensembles import (
+    EnsembleExplorationPolicy,
+    EnsembleLinear,
+    EnsembleQNetwork,
+    MajorityVotePolicy,
+    action_values_of,
+    masked_head_loss,
+)
+
+
+def test_ensemble_linear_equals_one_matmul_per_head() -> None:
+    torch.manual_seed(0)
+    layer = EnsembleLinear(4, 3, 5)
+    x = torch.randn(7, 4, 3)  # [B, M, in]
+    expected = torch.stack([x[:, m] @ layer.weight[m] + layer.bias[m] for m in range(4)], 1)
+    torch.testing.assert_close(layer(x), expected, rtol=1e-6, atol=1e-6)
+
+
+def test_ensemble_network_heads_are_independent_and_q_e_starts_near_zero() -> None:
+    torch.manual_seed(0)
+    net = EnsembleQNetwork(6, 3, num_heads=10, hidden=(100,), exploration_head=True)
+    q = net(torch.randn(256, 6))  # [B, M, A]
+    assert q.shape == (256, 10, 3)
+    ordinary = q[:, 1:]
+    assert ordinary.abs().mean() > 0.1
+    assert q[:, 0].abs().max() < 1e-3 * ordinary.abs().max() * 10
+    flat = net.layers[0].weight.reshape(10, -1)
+    correlation = torch.corrcoef(flat)[~torch.eye(10, dtype=torch.bool)]
+    assert correlation.abs().max() < 0.2  # independent draws, 600 weights per head
+    assert net(torch.randn(6)).shape == (10, 3)  # unbatched
+
+
+def test_ensemble_network_head_equals_its_own_mlp() -> None:
+    torch.manual_seed(1)
+    net = EnsembleQNetwork(4, 2, num_heads=3, hidden=(8, 5))
+    x = torch.randn(9, 4)
+    for m in range(3):
+        h = x
+        for layer in net.layers[:-1]:
+            h = torch.relu(h @ layer.weight[m] + layer.bias[m])
+        expected = h @ net.layers[-1].weight[m] + net.layers[-1].bias[m]
+        torch.testing.assert_close(net(x)[:, m], expected, rtol=1e-6, atol=1e-6)
+
+
+def test_shared_torso_gets_gradients_from_every_head() -> None:
+    torch.manual_seed(2)
+    torso = nn.Linear(5, 8)
+    net = EnsembleQNetwork(8, 2, num_heads=4, hidden=(16,), torso=torso)
+    for m in range(4):
+        torso.zero_grad()
+        net(torch.randn(3, 5))[:, m].sum().backward()
+        assert torso.weight.grad.abs().sum() > 0
+
+
+def test_action_values_of_one_hot_and_categorical() -> None:
+    q = torch.arange(12.0).reshape(2, 2, 3)  # [B=2, M=2, A=3]
+    one_hot = torch.tensor([[0, 0, 1], [1, 0, 0]])
+    assert action_values_of(q, one_hot, "one_hot").tolist() == [[2.0, 5.0], [6.0, 9.0]]
+    index = torch.tensor([[2], [0]])
+    assert action_values_of(q, index, "categorical").tolist() == [[2.0, 5.0], [6.0, 9.0]]
+    with pytest.raises(ValueError, match="one-hot action must have shape"):
+        action_values_of(q, torch.tensor([2, 0]), "one_hot")
+    with pytest.raises(ValueError, match="action_space must be"):
+        action_values_of(q, index, "discrete")
+
+
+def test_masked_head_loss_value_and_zero_gradient_where_masked() -> None:
+    prediction = torch.tensor([[1.0, 2.0], [0.0, -1.0]], requires_grad=True)  # [B=2, M=2]
+    target = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    mask = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
+    loss = masked_head_loss(prediction, target, mask, "l2")
+    assert loss.item() == pytest.approx((1.0 + 0.0 + 1.0 + 4.0) / 2)
+    loss.backward()
+    assert prediction.grad[0, 1].item() == 0.0
+    assert prediction.grad.tolist() == [[1.0, 0.0], [-1.0, -2.0]]  # d/dp (p - t)^2 / B
+    with pytest.raises(ValueError, match="bootstrap_mask must have shape"):
+        masked_head_loss(prediction, target, mask[:, :1], "l2")
+
+
+def _heads_prefer_their_index(batch: int = 1) -> torch.Tensor:
+    """``[B, M=4, A=4]``: ordinary head k prefers action k; Q_E (head 0) strongly action 0."""
+    q = torch.eye(4).unsqueeze(0).repeat(batch, 1, 1)
+    q[:, 0] = torch.tensor([100.0, 0.0, 0.0, 0.0])
+    return q
+
+
+def test_exploration_policy_draws_a_head_per_episode_and_q_e_with_probability_chi() -> None:
+    policy = EnsembleExplorationPolicy(exploration_head=True, chi=0.25, seed=0)
+    actions = []
+    for _ in range(400):
+        td = TensorDict({"action_value": _heads_prefer_their_index(),
+                         "is_init": torch.ones(1, 1, dtype=torch.bool)}, batch_size=[1])
+        first = policy(td)["action"].argmax(-1).item()
+        td["is_init"] = torch.zeros(1, 1, dtype=torch.bool)
+        assert policy(td)["action"].argmax(-1).item() == first  # same head within an episode
+        actions.append(first)
+    counts = torch.bincount(torch.tensor(actions), minlength=4)
+    assert 70 <= counts[0] <= 130  # psi = 1: Q_E wins; 100 expected, sd 8.7
+    assert all(counts[k] >= 70 for k in (1, 2, 3))  # the ordinary heads, uniformly
+
+
+def test_bootstrapped_policy_uses_every_head_and_never_adds_q_e() -> None:
+    policy = EnsembleExplorationPolicy(exploration_head=False, seed=1)
+    q = torch.eye(4).unsqueeze(0)  # head k prefers action k, head 0 action 0
+    seen = set()
+    for _ in range(100):
+        td = TensorDict({"action_value": q, "is_init": torch.ones(1, 1, dtype=torch.bool)},
+                        batch_size=[1])
+        seen.add(policy(td)["action"].argmax(-1).item())
+    assert seen == {0, 1, 2, 3}
+
+
+def test_exploration_policy_state_dict_resumes_the_draws() -> None:
+    policy = EnsembleExplorationPolicy(exploration_head=True, chi=0.5, seed=3)
+    td = TensorDict({"action_value": _heads_prefer_their_index(5),
+                     "is_init": torch.ones(5, 1, dtype=torch.bool)}, batch_size=[5])
+    policy(td.clone())
+    copy = EnsembleExplorationPolicy(exploration_head=True, chi=0.5, seed=99)
+    copy.load_state_dict(policy.state_dict())
+    assert torch.equal(copy(td.clone())["action"], policy(td.clone())["action"])
+
+
+def test_majority_vote_excludes_the_exploration_head() -> None:
+    q = torch.tensor([[[9.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 3.0, 0.0]]])
+    td = TensorDict({"action_value": q}, batch_size=[1])
+    assert MajorityVotePolicy(exploration_head=True)(td.clone())["action"].tolist() == [[0, 1, 0]]
+    # with head 0 voting, actions 0 and 1 tie at two votes each: the lower index wins
+    assert MajorityVotePolicy(exploration_head=False)(td)["action"].tolist() == [[1, 0, 0]]
