@@ -26,6 +26,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.objectives import LossModule
@@ -139,7 +140,7 @@ def masked_head_loss(prediction: Tensor, target: Tensor, mask: Tensor,
     return (mask.to(per_head.dtype) * per_head).sum(-1).mean()
 
 
-class EnsembleExplorationPolicy(nn.Module):
+class EnsembleExplorationPolicy(TensorDictModuleBase):
     """Algorithm 3's behaviour: ``argmax_a Q_i(s, a) + psi Q_E(s, a)``, ``i`` and ``psi`` drawn
     per episode.
 
@@ -149,6 +150,9 @@ class EnsembleExplorationPolicy(nn.Module):
     from all heads and ``psi = 0`` (bootstrapped DQN). The drawn heads are part of the state
     dict, so a checkpoint resumes mid-episode.
     """
+
+    in_keys = ["action_value", "is_init"]
+    out_keys = ["action"]
 
     def __init__(self, *, exploration_head: bool, chi: float = 0.25, seed: int = 0) -> None:
         super().__init__()
@@ -188,10 +192,13 @@ class EnsembleExplorationPolicy(nn.Module):
         self.head, self.optimistic = state["head"].clone(), state["optimistic"].clone()
 
 
-class MajorityVotePolicy(nn.Module):
+class MajorityVotePolicy(TensorDictModuleBase):
     """The greedy action most ordinary heads agree on: ``action_value [*B, M, A]`` -> one-hot
     ``action [*B, A]`` (ties to the lowest action index). Head 0 does not vote when it is the
     exploration head."""
+
+    in_keys = ["action_value"]
+    out_keys = ["action"]
 
     def __init__(self, *, exploration_head: bool) -> None:
         super().__init__()

@@ -12,7 +12,9 @@ import pytest
 
 import recipes
 
-RECIPES = sorted(f"recipes.{m.name}" for m in pkgutil.iter_modules(recipes.__path__))
+# modules whose name starts with "_" hold code that recipes share, not recipes
+RECIPES = sorted(f"recipes.{m.name}" for m in pkgutil.iter_modules(recipes.__path__)
+                 if not m.name.startswith("_"))
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 

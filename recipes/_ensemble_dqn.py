@@ -1,0 +1,202 @@
+"""Shared body of the ensemble-DQN recipes (recipes/odqn_acrobot.py, odqn_cartpole_sparse.py).
+
+Not a recipe itself: the config base and the training function that DQN, bootstrapped DQN
+and optimistic DQN share (thesis section 7.3, Algorithm 3, Table D.4), wired on the shared
+online loop (``pipeline.online.train_online``):
+
+- ``dqn``: TorchRL's ``DQNLoss`` (one head, target network, epsilon-greedy decayed linearly);
+- ``bdqn``: ``modules.bdqn.BDQNLoss`` on ``num_heads`` heads, a head drawn per episode;
+- ``odqn``: ``modules.odqn.ODQNLoss``, head 0 the exploration head ``Q_E`` (output layer
+  initialised near 0), ``num_heads - 1`` ordinary heads; per episode an ordinary head is drawn
+  and acts optimistically (``argmax Q_i + Q_E``) with probability ``chi``; eta adapted at each
+  target update from the KL violations (``iota_max``), or fixed with ``adaptive_eta=False``.
+
+The ensembles are one ``modules.ensembles.EnsembleQNetwork`` (the heads in one batched call),
+their replay buffer draws a Bernoulli(``mask_probability``) bootstrap mask per transition and
+head on write (``pipeline.bootstrap.BootstrapMasks``), and their greedy evaluation is the
+majority vote of the ordinary heads. Every ``eval_every`` steps the greedy policy plays
+``eval_episodes`` episodes from fixed initial states, a row is logged and a checkpoint written
+(``--resume`` continues from it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import pandas as pd
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, InitTracker
+from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, HardUpdate
+
+from modules.bdqn import BDQNLoss
+from modules.ensembles import EnsembleExplorationPolicy, EnsembleQNetwork, MajorityVotePolicy
+from modules.odqn import ODQNLoss
+from pipeline.bootstrap import BootstrapMasks
+from pipeline.checkpoint import seed_everything
+from pipeline.config import RecipeConfig, Run, param, require
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import plot_learning_curves
+from pipeline.online import require_schedule, train_online
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+
+EVAL_SEED_OFFSET = 1_000_003
+EVAL_MAX_STEPS = 10_000  # a cap only: the environments end their episodes earlier
+LABELS = {"dqn": "DQN", "bdqn": "BDQN", "odqn": "ODQN"}
+
+
+@dataclass(frozen=True)
+class EnsembleDQNConfig(RecipeConfig):
+    """Fields shared by the ensemble-DQN recipes; defaults are Table D.4's Acrobot column."""
+
+    algo: Literal["dqn", "bdqn", "odqn"] = param("odqn", "DQN, bootstrapped DQN or ODQN.")
+    env: str = param("gym:Acrobot-v1", "Environment name (see pipeline.envs).")
+    num_actions: int | None = param(None, "Discretise a continuous action into this many "
+                                          "values (None: the env's own discrete actions).")
+    frame_skip: int = param(1, "Environment steps per decision (rewards summed).")
+    num_frames: int = param(250_000, "Decisions collected in total (Table D.4).")
+    frames_per_batch: int = param(10, "Decisions per collector batch.")
+    updates_per_batch: int = param(10, "Gradient updates after each batch (one per step).")
+    init_random_frames: int = param(1_000, "Decisions taken uniformly at random first.")
+    buffer_size: int = param(5_000, "Replay memory (Table D.4).")
+    batch_size: int = param(32, "Transitions per update (Table D.4).")
+    hidden: int = param(100, "ReLU units of each head's hidden layer (Table D.4).")
+    num_heads: int = param(10, "Heads of BDQN and ODQN (ODQN: Q_E and 9 ordinary heads).")
+    lr: float = param(1e-3, "Adam learning rate (Table D.4).")
+    gamma: float = param(0.99, "Discount factor.")
+    loss_function: Literal["l2", "smooth_l1"] = param("l2", "Squared error or Huber.")
+    target_update_interval: int = param(600, "Updates between target-network copies "
+                                             "(and eta adaptations).")
+    mask_probability: float = param(0.5, "Bootstrap mask p (Table D.4).")
+    chi: float = param(0.25, "ODQN: probability of an optimistic episode.")
+    eta: float = param(1.0, "ODQN: initial (or fixed) optimism temperature.")
+    iota_max: float = param(1.0, "ODQN: KL bound of the belief.")
+    adaptive_eta: bool = param(True, "ODQN: adapt eta (eq. 7.15) or keep it fixed.")
+    ensemble_epsilon: float = param(0.0, "BDQN/ODQN: epsilon-greedy on top of the heads "
+                                         "(Table D.4: 0).")
+    eps_init: float = param(1.0, "DQN: initial epsilon.")
+    eps_end: float = param(0.05, "DQN: final epsilon.")
+    eps_decay_frames: int = param(50_000, "DQN: decisions over which epsilon decays.")
+    max_grad_norm: float = param(10.0, "Gradient-norm clipping threshold.")
+    eval_every: int = param(3_000, "Decisions between evaluations (Table D.4).")
+    eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
+
+    def validate(self) -> None:
+        for name in ("frame_skip", "num_frames", "frames_per_batch", "updates_per_batch",
+                     "buffer_size", "batch_size", "hidden", "target_update_interval",
+                     "eps_decay_frames", "eval_every", "eval_episodes"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.num_actions is None or self.num_actions >= 2,
+                f"num_actions must be None or >= 2, got {self.num_actions}")
+        require(self.num_heads >= (2 if self.algo == "odqn" else 1),
+                f"num_heads must be >= 2 for odqn (Q_E and an ordinary head), got "
+                f"{self.num_heads}")
+        require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
+        require(self.lr > 0 and self.max_grad_norm > 0, "lr and max_grad_norm must be > 0")
+        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
+        require(0 < self.mask_probability <= 1,
+                f"mask_probability must be in (0, 1], got {self.mask_probability}")
+        require(0 <= self.chi <= 1, f"chi must be in [0, 1], got {self.chi}")
+        require(self.eta > 0 and self.iota_max > 0, "eta and iota_max must be > 0")
+        require(0 <= self.ensemble_epsilon <= 1, "ensemble_epsilon must be in [0, 1]")
+        require(0 <= self.eps_end <= self.eps_init <= 1,
+                f"need 0 <= eps_end <= eps_init <= 1, got {self.eps_end}, {self.eps_init}")
+        require_schedule(self)
+
+
+def make_ensemble_env(config: EnsembleDQNConfig, seed: int | None = None) -> EnvBase:
+    """The configured env with one-hot actions and an ``is_init`` flag for the head draws."""
+    env = make_env(config.env, seed=seed, discrete_actions=config.num_actions,
+                   frame_skip=config.frame_skip)
+    return env.append_transform(InitTracker())
+
+
+def build_agent(config: EnsembleDQNConfig, env: EnvBase):
+    """``(loss, behaviour policy, greedy policy, epsilon-greedy module)`` for ``config.algo``."""
+    num_actions = env.action_spec.shape[-1]
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    if config.algo == "dqn":
+        q_net = MLP(in_features=observation_dim, out_features=num_actions,
+                    num_cells=[config.hidden], activation_class=torch.nn.ReLU)
+        actor = QValueActor(q_net, in_keys=["observation"], spec=env.action_spec)
+        loss = DQNLoss(actor, loss_function=config.loss_function, delay_value=True,
+                       double_dqn=False, action_space=env.action_spec)
+        loss.make_value_estimator(gamma=config.gamma)
+        explore = EGreedyModule(env.action_spec, eps_init=config.eps_init,
+                                eps_end=config.eps_end,
+                                annealing_num_steps=config.eps_decay_frames)
+        return loss, TensorDictSequential(actor, explore), actor, explore
+    optimistic = config.algo == "odqn"
+    network = EnsembleQNetwork(observation_dim, num_actions, num_heads=config.num_heads,
+                               hidden=(config.hidden,), exploration_head=optimistic)
+    value = TensorDictModule(network, in_keys=["observation"], out_keys=["action_value"])
+    if optimistic:
+        loss = ODQNLoss(value, gamma=config.gamma, eta=config.eta, iota_max=config.iota_max,
+                        adaptive_eta=config.adaptive_eta, loss_function=config.loss_function)
+    else:
+        loss = BDQNLoss(value, gamma=config.gamma, loss_function=config.loss_function)
+    heads = EnsembleExplorationPolicy(exploration_head=optimistic, chi=config.chi,
+                                      seed=config.seed)
+    explore = EGreedyModule(env.action_spec, eps_init=config.ensemble_epsilon,
+                            eps_end=config.ensemble_epsilon, annealing_num_steps=1)
+    greedy = TensorDictSequential(value, MajorityVotePolicy(exploration_head=optimistic))
+    return loss, TensorDictSequential(value, heads, explore), greedy, explore
+
+
+def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
+    """Train, evaluate, log and checkpoint; return the metrics table."""
+    out = prepare_run_dir(run, recipe)
+    seed_everything(config.seed)
+    env = make_ensemble_env(config, seed=config.seed)
+    eval_env = make_ensemble_env(config)
+    loss, policy, greedy, explore = build_agent(config, env)
+    # copied on the update count, which the checkpoint keeps (HardUpdate's own counter is not)
+    target_updater = HardUpdate(loss, value_network_update_interval=1)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    masked_heads = {"dqn": 0, "bdqn": config.num_heads, "odqn": config.num_heads - 1}
+    transform = (BootstrapMasks(masked_heads[config.algo], config.mask_probability,
+                                seed=config.seed) if config.algo != "dqn" else None)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
+                                    batch_size=config.batch_size, transform=transform)
+
+    def update(number: int) -> dict[str, float]:
+        out_td = loss(buffer.sample())
+        total = sum(value for key, value in out_td.items() if key.startswith("loss"))
+        optimizer.zero_grad()
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+        optimizer.step()
+        if number % config.target_update_interval == 0:
+            target_updater.step()
+            if config.algo == "odqn":
+                loss.adapt_eta()
+        return {key: float(value.detach()) for key, value in out_td.items()}
+
+    train_online(env, policy, buffer, update,
+                 objects={"loss": loss, "policy": policy, "optimizer": optimizer,
+                          "buffer": buffer},
+                 num_frames=config.num_frames, frames_per_batch=config.frames_per_batch,
+                 updates_per_batch=config.updates_per_batch,
+                 init_random_frames=config.init_random_frames, eval_every=config.eval_every,
+                 evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
+                                                  max_steps=EVAL_MAX_STEPS,
+                                                  seed=config.seed + EVAL_SEED_OFFSET),
+                 seed=config.seed, out=out, run=run, desc=recipe.split(".")[-1],
+                 after_batch=explore.step,
+                 row_extras=lambda: {"train/epsilon": float(explore.eps)})
+    plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
+                         out_png=out / "learning_curve.png", labels=[LABELS[config.algo]],
+                         title=f"{LABELS[config.algo]} on {config.env}")
+    return pd.read_csv(out / METRICS_FILE)
+
+
+def print_summary(metrics: pd.DataFrame, config: EnsembleDQNConfig, out) -> None:
+    final = metrics["eval/return_mean"].iloc[-1]
+    print(f"{LABELS[config.algo]} on {config.env}: final greedy return {final:.1f} "
+          f"(best {metrics['eval/return_mean'].max():.1f}, mean over the run "
+          f"{metrics['eval/return_mean'].mean():.1f}) after {int(metrics['step'].iloc[-1])} "
+          f"decisions in {metrics['time/elapsed_s'].iloc[-1]:.0f} s; outputs in {out}")

@@ -1,0 +1,53 @@
+"""DQN, bootstrapped DQN and optimistic DQN on Acrobot (thesis section 7.3, Table D.4).
+
+``gym:Acrobot-v1`` (Gymnasium: 6-D observation of cosines, sines and velocities, 3 torques,
+reward -1 per step until the tip swings above the bar, at most 500 steps). Settings of
+Table D.4: 10 heads of one hidden layer of 100 ReLU units, squared-error loss, Adam 1e-3,
+batch 32, replay memory 5000, target network copied every 600 updates, bootstrap masks
+p = 0.5, no epsilon for the ensembles, evaluation every 3000 steps, 250k steps; ODQN with
+chi = 0.25 and iota_max = 1. One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
+seeds with::
+
+    python -m pipeline.sweep recipes.odqn_acrobot --seeds 0 1 2 --vary algo=dqn,bdqn,odqn \\
+        --out runs/odqn_acrobot
+
+See ``recipes/_ensemble_dqn.py`` for what each algorithm does; ``--help`` lists every option.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import pandas as pd
+
+from pipeline.config import parse_cli
+from recipes._ensemble_dqn import EnsembleDQNConfig, print_summary, train
+
+RECIPE = "recipes.odqn_acrobot"
+
+
+@dataclass(frozen=True)
+class ODQNAcrobotConfig(EnsembleDQNConfig):
+    """Table D.4's Acrobot settings (the shared defaults)."""
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(num_frames=600, init_random_frames=200, buffer_size=600, hidden=16,
+                  num_heads=3, target_update_interval=50, eval_every=300, eval_episodes=1),
+    "default": {},
+    "paper": {},
+}
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(ODQNAcrobotConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/odqn_acrobot")
+    metrics = train(run.config, run, RECIPE)
+    print_summary(metrics, run.config, run.out)
+    return metrics
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -1,0 +1,72 @@
+"""recipes/odqn_acrobot.py and recipes/odqn_cartpole_sparse.py (shared body
+recipes/_ensemble_dqn.py): determinism, resume, ODQN bookkeeping, config checks."""
+
+import pytest
+
+from pipeline import online
+from recipes import odqn_acrobot, odqn_cartpole_sparse
+from tests.recipes.resume_check import (
+    assert_crash_and_resume_match,
+    assert_same_metrics,
+    without_wall_clock,
+)
+
+SMOKE = ["--preset", "smoke", "--no-progress"]
+
+
+def run(recipe, out, *extra):
+    return recipe.main([*SMOKE, "--out", str(out), *extra])
+
+
+@pytest.mark.parametrize("algo", ["dqn", "bdqn", "odqn"])
+def test_same_seed_gives_identical_metrics(algo, tmp_path):
+    a = run(odqn_acrobot, tmp_path / "a", "--algo", algo)
+    b = run(odqn_acrobot, tmp_path / "b", "--algo", algo)
+    c = run(odqn_acrobot, tmp_path / "c", "--algo", algo, "--seed", "1")
+    assert list(a["step"]) == [300, 600]
+    # 200 random steps, then 10 updates after each batch of 10 steps from step 200 on
+    assert list(a["train/updates"]) == [110, 410]
+    assert_same_metrics(a, b)
+    assert not without_wall_clock(a).equals(without_wall_clock(c))
+    assert (-500 <= a["eval/return_mean"]).all() and (a["eval/return_mean"] <= 0).all()
+
+
+def test_odqn_logs_its_bonus_and_adapts_eta(tmp_path):
+    metrics = run(odqn_acrobot, tmp_path, "--algo", "odqn")
+    for column in ("train/loss_ordinary", "train/loss_exploration", "train/bonus_mean",
+                   "train/kl_mean", "train/violation_ratio", "train/q_spread"):
+        assert metrics[column].notna().all()
+    assert (metrics["train/bonus_mean"] >= 0).all()
+    # eta starts at 1 and is adapted every 50 updates (eq. 7.15): it has moved
+    assert (metrics["train/eta"] != 1.0).all()
+    fixed = run(odqn_acrobot, tmp_path / "fixed", "--algo", "odqn", "--adaptive-eta", "false")
+    assert (fixed["train/eta"] == 1.0).all()
+
+
+@pytest.mark.parametrize("algo", ["bdqn", "odqn"])
+def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, monkeypatch):
+    argv = [*SMOKE, "--algo", algo]
+    logged = assert_crash_and_resume_match(odqn_acrobot, argv, tmp_path, monkeypatch,
+                                           kill_at_save=2, saver=online)
+    assert logged == [300, 600]
+
+
+def test_sparse_cartpole_smoke_runs_every_algorithm(tmp_path):
+    for algo in ("dqn", "bdqn", "odqn"):
+        metrics = run(odqn_cartpole_sparse, tmp_path / algo, "--algo", algo)
+        assert list(metrics["step"]) == [250, 500]
+        assert ((0 <= metrics["eval/return_mean"]) & (metrics["eval/return_mean"] <= 1000)).all()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "odqn", "--num-heads", "1"], "num_heads must be >= 2 for odqn"),
+    (["--mask-probability", "0"], "mask_probability must be in (0, 1]"),
+    (["--eval-every", "305"], "eval_every (305) must be a multiple of frames_per_batch (10)"),
+    (["--algo", "sac"], "invalid choice: 'sac'"),
+])
+def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        run(odqn_acrobot, tmp_path, *argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "config.json").exists()
