@@ -1,0 +1,193 @@
+"""ODQN benchmark: time per gradient update of ODQN with M heads against one-head DQN.
+
+Each setting builds its loss on the Acrobot shapes (observation 6, 3 actions) with the same
+network width (one hidden layer of ``hidden`` ReLU units per head) and a replay buffer of
+``buffer_size`` random transitions (bootstrap masks drawn on write), then runs ``warmup``
+updates and ``repeats`` timed ones: sample a batch, the loss, backward, gradient clipping and
+an Adam step, as recipes/odqn_acrobot.py updates. Settings:
+
+- ``dqn``: TorchRL's ``DQNLoss`` on a one-head MLP;
+- ``bdqn``: ``BDQNLoss`` on an ``M``-head ``EnsembleQNetwork`` (the heads in one batched call);
+- ``odqn``: ``ODQNLoss`` on the same ensemble with its exploration head (the exploration
+  target, KL count and bonus statistics included).
+
+Outputs in ``--out``: ``bench.csv`` (median and interquartile range per setting, the ratio to
+DQN), ``metrics.csv`` (step = setting index), ``config.json``, ``bench_odqn.png`` and a printed
+table. Timings depend on the machine's load: each row records the load average and the torch
+threads used. ``--preset smoke`` takes seconds.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import LazyTensorStorage, OneHot, TensorDictReplayBuffer
+from torchrl.modules import MLP, QValueActor
+from torchrl.objectives import DQNLoss, LossModule
+
+from modules.bdqn import BDQNLoss
+from modules.ensembles import EnsembleQNetwork
+from modules.odqn import ODQNLoss
+from pipeline.bootstrap import BootstrapMasks
+from pipeline.checkpoint import seed_everything
+from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
+from pipeline.logging import CSVLogger
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+
+RECIPE = "recipes.bench_odqn"
+OBSERVATION_DIM, NUM_ACTIONS = 6, 3  # gym:Acrobot-v1
+ALGOS = ("dqn", "bdqn", "odqn")
+
+
+@dataclass(frozen=True)
+class BenchODQNConfig(RecipeConfig):
+    num_heads: int = param(10, "Heads of BDQN and ODQN (Table D.4).")
+    hidden: int = param(100, "ReLU units of each head's hidden layer (Table D.4).")
+    batch_size: int = param(32, "Transitions per update (Table D.4).")
+    buffer_size: int = param(5_000, "Random transitions in the replay buffer.")
+    warmup: int = param(50, "Untimed updates first.")
+    repeats: int = param(1_000, "Timed updates per setting.")
+    torch_threads: int = param(1, "torch.set_num_threads (0: torch's default).")
+
+    def validate(self) -> None:
+        for name in ("num_heads", "hidden", "batch_size", "buffer_size", "repeats"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.num_heads >= 2, f"num_heads must be >= 2 for ODQN, got {self.num_heads}")
+        require(self.warmup >= 0 and self.torch_threads >= 0,
+                "warmup and torch_threads must be >= 0")
+        require(self.batch_size <= self.buffer_size, "batch_size must be <= buffer_size")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(buffer_size=200, warmup=2, repeats=20),
+    "default": {},
+    "paper": {},
+}
+
+
+def random_transitions(n: int, generator: torch.Generator) -> TensorDict:
+    """``n`` transitions with Acrobot's shapes, one-hot actions and random rewards."""
+    actions = torch.randint(NUM_ACTIONS, (n,), generator=generator)
+    terminated = torch.rand(n, 1, generator=generator) < 0.01
+    return TensorDict({
+        "observation": torch.randn(n, OBSERVATION_DIM, generator=generator),
+        "action": torch.nn.functional.one_hot(actions, NUM_ACTIONS),
+        "next": {"observation": torch.randn(n, OBSERVATION_DIM, generator=generator),
+                 "reward": -torch.ones(n, 1),
+                 "terminated": terminated, "done": terminated},
+    }, batch_size=[n])
+
+
+def build_loss(algo: str, config: BenchODQNConfig) -> tuple[LossModule, int]:
+    """The loss of ``algo`` and the number of bootstrap-masked heads (0 for DQN)."""
+    if algo == "dqn":
+        q_net = MLP(in_features=OBSERVATION_DIM, out_features=NUM_ACTIONS,
+                    num_cells=[config.hidden], activation_class=torch.nn.ReLU)
+        actor = QValueActor(q_net, in_keys=["observation"], spec=OneHot(NUM_ACTIONS))
+        loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=False)
+        loss.make_value_estimator(gamma=0.99)
+        return loss, 0
+    optimistic = algo == "odqn"
+    network = EnsembleQNetwork(OBSERVATION_DIM, NUM_ACTIONS, num_heads=config.num_heads,
+                               hidden=(config.hidden,), exploration_head=optimistic)
+    value = TensorDictModule(network, in_keys=["observation"], out_keys=["action_value"])
+    if optimistic:
+        return ODQNLoss(value, gamma=0.99), config.num_heads - 1
+    return BDQNLoss(value, gamma=0.99), config.num_heads
+
+
+def time_updates(algo: str, config: BenchODQNConfig) -> dict[str, float]:
+    """Median and quartiles (ms) of ``repeats`` full updates of ``algo``."""
+    seed_everything(config.seed)
+    loss, masked = build_loss(algo, config)
+    transform = BootstrapMasks(masked, seed=config.seed) if masked else None
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
+                                    batch_size=config.batch_size, transform=transform)
+    buffer.extend(random_transitions(config.buffer_size,
+                                     torch.Generator().manual_seed(config.seed)))
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
+
+    def update() -> None:
+        out = loss(buffer.sample())
+        total = sum(value for key, value in out.items() if key.startswith("loss"))
+        optimizer.zero_grad()
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)
+        optimizer.step()
+
+    for _ in range(config.warmup):
+        update()
+    times = []
+    for _ in range(config.repeats):
+        start = time.perf_counter()
+        update()
+        times.append(time.perf_counter() - start)
+    ms = pd.Series(times) * 1e3
+    return {"update_ms_median": ms.median(), "update_ms_q25": ms.quantile(0.25),
+            "update_ms_q75": ms.quantile(0.75),
+            "parameters": sum(p.numel() for p in loss.parameters())}
+
+
+def bench(config: BenchODQNConfig, run: Run) -> pd.DataFrame:
+    if run.resume:
+        raise ConfigError(f"{RECIPE} takes seconds and writes no checkpoint: run it again "
+                          "with --overwrite instead of --resume")
+    out = prepare_run_dir(run, RECIPE)
+    if config.torch_threads:
+        torch.set_num_threads(config.torch_threads)
+    rows, start = [], time.perf_counter()
+    with CSVLogger(out / METRICS_FILE) as logger:
+        for index, algo in enumerate(ALGOS):
+            figures = time_updates(algo, config)
+            heads = 1 if algo == "dqn" else config.num_heads
+            rows.append({"algo": algo, "heads": heads, **figures,
+                         "torch_threads": torch.get_num_threads(),
+                         "load_average_1min": os.getloadavg()[0]})
+            logger.log(index, {f"{algo}/update_ms_median": figures["update_ms_median"],
+                               "time/elapsed_s": time.perf_counter() - start})
+    table = pd.DataFrame(rows)
+    table["ratio_to_dqn"] = table["update_ms_median"] / table.loc[0, "update_ms_median"]
+    table.to_csv(out / "bench.csv", index=False)
+    plot_bench(table, out / "bench_odqn.png", config)
+    return table
+
+
+def plot_bench(table: pd.DataFrame, out_png: Path, config: BenchODQNConfig) -> None:
+    """Bars of the median update time with interquartile whiskers."""
+    from matplotlib.figure import Figure  # imported here: matplotlib is slow to import
+
+    fig = Figure(figsize=(6, 4), layout="constrained")
+    ax = fig.add_subplot()
+    labels = [f"{algo.upper()}\n{heads} head{'s' if heads > 1 else ''}"
+              for algo, heads in zip(table["algo"], table["heads"], strict=True)]
+    median = table["update_ms_median"]
+    errors = [median - table["update_ms_q25"], table["update_ms_q75"] - median]
+    ax.bar(labels, median, yerr=errors, capsize=4)
+    ax.set_ylabel("ms per gradient update (median, IQR)")
+    ax.set_title(f"Update time, batch {config.batch_size}, {config.hidden} units per head")
+    ax.grid(alpha=0.3, axis="y")
+    fig.savefig(out_png, format="png", dpi=120)
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(BenchODQNConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/bench_odqn")
+    table = bench(run.config, run)
+    print(table[["algo", "heads", "update_ms_median", "update_ms_q25", "update_ms_q75",
+                 "ratio_to_dqn", "parameters", "torch_threads",
+                 "load_average_1min"]].to_string(index=False, float_format="%.3f"))
+    print(f"outputs in {run.out}")
+    return table
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
