@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.objectives import LossModule
@@ -37,8 +38,8 @@ __all__ = [
     "EnsembleLinear",
     "EnsembleQNetwork",
     "MajorityVotePolicy",
+    "EnsembleQLoss",
     "action_values_of",
-    "ensemble_action_values",
     "masked_head_loss",
 ]
 
@@ -215,17 +216,76 @@ def _one_hot_argmax(values: Tensor) -> Tensor:
     return nn.functional.one_hot(values.argmax(-1), values.shape[-1])
 
 
-def ensemble_action_values(loss: LossModule, tensordict: TensorDictBase,
-                           observation_key: NestedKey, params: TensorDictBase) -> Tensor:
-    """The loss's value network's ``action_value [B, M, A]`` at ``observation_key`` under
-    ``params`` (its own or its target parameters)."""
-    network = loss.value_network
-    inputs = TensorDict({network.in_keys[0]: tensordict.get(observation_key)},
-                        batch_size=tensordict.batch_size)
-    with params.to_module(network):
-        network(inputs)
-    q = inputs.get(loss.tensor_keys.action_value)
-    if q.dim() != 3:
-        raise ValueError(f"the value network must write {loss.tensor_keys.action_value!r} "
-                         f"with shape [B, M, A], got {list(q.shape)}")
-    return q
+
+class EnsembleQLoss(LossModule):
+    """Shared base of :class:`modules.bdqn.BDQNLoss` and :class:`modules.odqn.ODQNLoss`: the
+    keys of a transition, the value network writing ``action_value [B, M, A]`` and its target
+    copy (``target_value_network_params``, copied by TorchRL's ``HardUpdate``/``SoftUpdate``).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of a transition; remap with ``set_keys``."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        action_value: NestedKey = "action_value"
+        bootstrap_mask: NestedKey = "bootstrap_mask"
+        reward: NestedKey = ("next", "reward")
+        terminated: NestedKey = ("next", "terminated")
+        next_observation: NestedKey = ("next", "observation")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(self, value_network: TensorDictModule, *, gamma: float, loss_function: str,
+                 action_space: str) -> None:
+        super().__init__()
+        if not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if loss_function not in ("l1", "l2", "smooth_l1"):
+            raise ValueError(f"loss_function must be 'l1', 'l2' or 'smooth_l1', got "
+                             f"{loss_function!r}")
+        if action_space not in ("one_hot", "categorical"):
+            raise ValueError(f"action_space must be 'one_hot' or 'categorical', got "
+                             f"{action_space!r}")
+        self.gamma, self.loss_function, self.action_space = gamma, loss_function, action_space
+        self.convert_to_functional(value_network, "value_network", create_target_params=True)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: the targets are computed in ``forward``."""
+
+    def transition_values(self, tensordict: TensorDictBase
+                          ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """What both losses read from a batch of ``B`` transitions: each head's value of the
+        taken action ``[B, M]`` (online network, with gradients), the target network's
+        ``action_value`` at the next state ``[B, M, A]``, the reward ``[B]`` and the discount
+        ``gamma (1 - terminated)`` ``[B]`` (the last three detached)."""
+        keys = self.tensor_keys
+        q = self.action_values(tensordict, keys.observation)  # [B, M, A]
+        q_taken = action_values_of(q, tensordict.get(keys.action), self.action_space)
+        with torch.no_grad():
+            next_q = self.action_values(tensordict, keys.next_observation, target=True)
+            reward = tensordict.get(keys.reward).reshape(-1).to(q.dtype)  # [B]
+            terminated = tensordict.get(keys.terminated).reshape(-1)
+            discount = self.gamma * (~terminated.bool()).to(q.dtype)  # [B]
+        return q_taken, next_q, reward, discount
+
+    def action_values(self, tensordict: TensorDictBase, observation_key: NestedKey, *,
+                      target: bool = False) -> Tensor:
+        """``action_value [B, M, A]`` at ``observation_key``, of the online or target network."""
+        network = self.value_network
+        params = self.target_value_network_params if target else self.value_network_params
+        inputs = TensorDict({network.in_keys[0]: tensordict.get(observation_key)},
+                            batch_size=tensordict.batch_size)
+        with params.to_module(network):
+            network(inputs)
+        q = inputs.get(self.tensor_keys.action_value)
+        if q.dim() != 3:
+            raise ValueError(f"the value network must write {self.tensor_keys.action_value!r} "
+                             f"with shape [B, M, A], got {list(q.shape)}")
+        return q

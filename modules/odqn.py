@@ -55,17 +55,14 @@ ensemble without an exploration head.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictParams
-from tensordict.utils import NestedKey
+from tensordict.nn import TensorDictModule
 from torch import Tensor
-from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
-from modules.ensembles import action_values_of, ensemble_action_values, masked_head_loss
+from modules.ensembles import EnsembleQLoss, masked_head_loss
 
 __all__ = [
     "ODQNLoss",
@@ -202,7 +199,7 @@ def _check_values(values: Tensor, name: str) -> None:
         raise ValueError(f"{name} must be [..., M] with M >= 1 heads, got {tuple(values.shape)}")
 
 
-class ODQNLoss(LossModule):
+class ODQNLoss(EnsembleQLoss):
     """Optimistic DQN (eq. 7.13, Algorithm 3): an ensemble with an exploration head.
 
     The value network writes ``action_value [B, M, A]`` from ``observation``; head 0 is the
@@ -246,57 +243,26 @@ class ODQNLoss(LossModule):
         action_space: ``"one_hot"`` or ``"categorical"``.
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """Keys of a transition; remap with ``set_keys``."""
-
-        observation: NestedKey = "observation"
-        action: NestedKey = "action"
-        action_value: NestedKey = "action_value"
-        bootstrap_mask: NestedKey = "bootstrap_mask"
-        reward: NestedKey = ("next", "reward")
-        terminated: NestedKey = ("next", "terminated")
-        next_observation: NestedKey = ("next", "observation")
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
     out_keys = ["loss_ordinary", "loss_exploration"]
-
-    value_network: TensorDictModule
-    value_network_params: TensorDictParams
-    target_value_network_params: TensorDictParams
 
     def __init__(self, value_network: TensorDictModule, *, gamma: float, eta: float = 1.0,
                  iota_max: float = 1.0, adaptive_eta: bool = True,
                  loss_function: str = "l2", action_space: str = "one_hot") -> None:
-        super().__init__()
-        if not 0 <= gamma < 1:
-            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        super().__init__(value_network, gamma=gamma, loss_function=loss_function,
+                         action_space=action_space)
         if not (math.isfinite(eta) and eta > 0):
             raise ValueError(f"eta must be finite and > 0, got {eta}")
         if not iota_max > 0:
             raise ValueError(f"iota_max must be > 0, got {iota_max}")
-        self.gamma, self.iota_max, self.adaptive_eta = gamma, iota_max, adaptive_eta
-        self.loss_function, self.action_space = loss_function, action_space
+        self.iota_max, self.adaptive_eta = iota_max, adaptive_eta
         self.register_buffer("eta", torch.tensor(float(eta), dtype=torch.float64))
         self.register_buffer("violations", torch.zeros((), dtype=torch.long))
         self.register_buffer("constraints", torch.zeros((), dtype=torch.long))
-        self.convert_to_functional(value_network, "value_network", create_target_params=True)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: the targets are computed in :meth:`forward`."""
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        keys = self.tensor_keys
-        q = ensemble_action_values(self, tensordict, keys.observation, self.value_network_params)
-        q_taken = action_values_of(q, tensordict.get(keys.action), self.action_space)  # [B, M]
+        q_taken, next_q, reward, discount = self.transition_values(tensordict)
         with torch.no_grad():
-            next_q = ensemble_action_values(self, tensordict, keys.next_observation,
-                                    self.target_value_network_params)  # [B, M, A]
             ordinary, exploration = next_q[:, 1:], next_q[:, 0]  # [B, K, A], [B, A]
-            reward = tensordict.get(keys.reward).reshape(-1).to(q.dtype)  # [B]
-            terminated = tensordict.get(keys.terminated).reshape(-1)
-            discount = self.gamma * (~terminated.bool()).to(q.dtype)  # [B]
             eta = float(self.eta)
             ordinary_target = reward.unsqueeze(-1) + discount.unsqueeze(-1) * ordinary.amax(-1)
             bonus_target = exploration_target(ordinary, exploration, discount, eta)  # [B]
@@ -306,7 +272,7 @@ class ODQNLoss(LossModule):
             self.violations += violated.sum()
             self.constraints += violated.numel()
             bonus = optimistic_bonus(optimistic, discount, eta)  # [B]
-        mask = tensordict.get(keys.bootstrap_mask)
+        mask = tensordict.get(self.tensor_keys.bootstrap_mask)
         loss_ordinary = masked_head_loss(q_taken[:, 1:], ordinary_target, mask,
                                          self.loss_function)
         loss_exploration = distance_loss(q_taken[:, 0], bonus_target, self.loss_function).mean()
@@ -317,9 +283,9 @@ class ODQNLoss(LossModule):
             "bonus_mean": bonus.mean(),
             "bonus_max": bonus.max(),
             "kl_mean": kl.mean(),
-            "violation_ratio": violated.to(q.dtype).mean(),
+            "violation_ratio": violated.to(q_taken.dtype).mean(),
             "q_e_mean": q_taken[:, 0].detach().mean(),
-            "q_spread": q_taken[:, 1:].detach().std(-1).mean(),
+            "q_spread": q_taken[:, 1:].detach().std(-1, correction=0).mean(),
         }, batch_size=[])
 
     def adapt_eta(self) -> float:

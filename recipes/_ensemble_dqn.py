@@ -21,6 +21,7 @@ majority vote of the ordinary heads. Every ``eval_every`` steps the greedy polic
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -37,7 +38,7 @@ from modules.ensembles import EnsembleExplorationPolicy, EnsembleQNetwork, Major
 from modules.odqn import ODQNLoss
 from pipeline.bootstrap import BootstrapMasks
 from pipeline.checkpoint import seed_everything
-from pipeline.config import RecipeConfig, Run, param, require
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
@@ -82,7 +83,8 @@ class EnsembleDQNConfig(RecipeConfig):
     eps_end: float = param(0.05, "DQN: final epsilon.")
     eps_decay_frames: int = param(50_000, "DQN: decisions over which epsilon decays.")
     max_grad_norm: float = param(10.0, "Gradient-norm clipping threshold.")
-    eval_every: int = param(3_000, "Decisions between evaluations (Table D.4).")
+    eval_every: int = param(2_500, "Decisions between evaluations (Table D.4: 3000, which "
+                                   "does not divide its 250k steps).")
     eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
 
     def validate(self) -> None:
@@ -194,9 +196,17 @@ def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
     return pd.read_csv(out / METRICS_FILE)
 
 
-def print_summary(metrics: pd.DataFrame, config: EnsembleDQNConfig, out) -> None:
-    final = metrics["eval/return_mean"].iloc[-1]
-    print(f"{LABELS[config.algo]} on {config.env}: final greedy return {final:.1f} "
-          f"(best {metrics['eval/return_mean'].max():.1f}, mean over the run "
-          f"{metrics['eval/return_mean'].mean():.1f}) after {int(metrics['step'].iloc[-1])} "
-          f"decisions in {metrics['time/elapsed_s'].iloc[-1]:.0f} s; outputs in {out}")
+def run_recipe(config_class: type[EnsembleDQNConfig], presets: dict[str, dict],
+               argv: Sequence[str] | None, *, recipe: str, description: str,
+               default_out: str) -> pd.DataFrame:
+    """Parse the command line, train, print the headline figures; return the metrics."""
+    run = parse_cli(config_class, presets, argv, description=description,
+                    default_out=default_out)
+    config = run.config
+    metrics = train(config, run, recipe)
+    returns = metrics["eval/return_mean"]
+    print(f"{LABELS[config.algo]} on {config.env}: final greedy return {returns.iloc[-1]:.1f} "
+          f"(best {returns.max():.1f}, mean over the run {returns.mean():.1f}) after "
+          f"{int(metrics['step'].iloc[-1])} decisions in "
+          f"{metrics['time/elapsed_s'].iloc[-1]:.0f} s; outputs in {run.out}")
+    return metrics

@@ -4,8 +4,9 @@
 reward -1 per step until the tip swings above the bar, at most 500 steps). Settings of
 Table D.4: 10 heads of one hidden layer of 100 ReLU units, squared-error loss, Adam 1e-3,
 batch 32, replay memory 5000, target network copied every 600 updates, bootstrap masks
-p = 0.5, no epsilon for the ensembles, evaluation every 3000 steps, 250k steps; ODQN with
-chi = 0.25 and iota_max = 1. One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
+p = 0.5, no epsilon for the ensembles, 250k steps (evaluated every 2500, as Table D.4's 3000
+does not divide them); ODQN with chi = 0.25, iota_max = 1 and eta starting at 1 (the thesis
+gives no initial value). One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
 seeds with::
 
     python -m pipeline.sweep recipes.odqn_acrobot --seeds 0 1 2 --vary algo=dqn,bdqn,odqn \\
@@ -22,8 +23,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from pipeline.config import parse_cli
-from recipes._ensemble_dqn import EnsembleDQNConfig, print_summary, train
+from recipes._ensemble_dqn import EnsembleDQNConfig, run_recipe
 
 RECIPE = "recipes.odqn_acrobot"
 
@@ -42,11 +42,8 @@ PRESETS: dict[str, dict] = {
 
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
-    run = parse_cli(ODQNAcrobotConfig, PRESETS, argv, description=__doc__,
-                    default_out="runs/odqn_acrobot")
-    metrics = train(run.config, run, RECIPE)
-    print_summary(metrics, run.config, run.out)
-    return metrics
+    return run_recipe(ODQNAcrobotConfig, PRESETS, argv, recipe=RECIPE, description=__doc__,
+                      default_out="runs/odqn_acrobot")
 
 
 if __name__ == "__main__":

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import pandas as pd
 
-from pipeline.config import param, parse_cli
-from recipes._ensemble_dqn import EnsembleDQNConfig, print_summary, train
+from pipeline.config import param
+from recipes._ensemble_dqn import EnsembleDQNConfig, run_recipe
 
 RECIPE = "recipes.odqn_cartpole_sparse"
 
@@ -49,11 +49,8 @@ PRESETS: dict[str, dict] = {
 
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
-    run = parse_cli(ODQNCartpoleSparseConfig, PRESETS, argv, description=__doc__,
-                    default_out="runs/odqn_cartpole_sparse")
-    metrics = train(run.config, run, RECIPE)
-    print_summary(metrics, run.config, run.out)
-    return metrics
+    return run_recipe(ODQNCartpoleSparseConfig, PRESETS, argv, recipe=RECIPE, description=__doc__,
+                      default_out="runs/odqn_cartpole_sparse")
 
 
 if __name__ == "__main__":
