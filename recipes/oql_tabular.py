@@ -17,9 +17,15 @@ Outputs in ``--out``:
 - ``first_max_reward.csv``: per algorithm and run, the step at which the largest reward (chain
   1, taxi 15, frozen lake 1) was first observed, empty where it never was;
 - ``eval_returns.csv``: every run's greedy return at every evaluation;
-- ``learning_curves.png`` (mean over runs with 95% t-interval) and ``first_max_reward.png``
-  (box plot of the steps before the largest reward is first observed, runs that never saw it
-  counted in the legend), as the two rows of figure 7.3.
+- ``learning_curves.png`` (greedy return, mean over runs with 95% t-interval),
+  ``training_return.png`` (the behaviour policy's episodes) and ``first_max_reward.png`` (box
+  plot of the steps before the largest reward is first observed, runs that never saw it
+  counted in the labels), as the two rows of figure 7.3.
+
+The greedy policy is frozen during an evaluation: where its tables still hold their initial
+values (OIQL's ``R_max``, the others' random draws) it can repeat an untried move forever, so
+its return can stay far below the behaviour policy's, whose epsilon and updates break such
+loops.
 
 The discount (not given in the thesis for the tabular runs) is 0.99. Episodes are cut after
 ``N + 9`` steps on the chain (Osband et al.), 200 on Frozen Lake (Gymnasium's limit) and
@@ -237,8 +243,17 @@ def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
         "return", out_png=out / "learning_curves.png",
         labels=[LABELS[algo] for algo in config.algos],
         title=f"Greedy return on {title}, mean of {config.seeds} runs")
+    metrics = pd.read_csv(out / METRICS_FILE)
+    plot_learning_curves(
+        [[pd.DataFrame({"step": metrics["step"],
+                        "return": metrics[f"train/{algo}/return_mean"]})]
+         for algo in config.algos],
+        "return", out_png=out / "training_return.png",
+        labels=[LABELS[algo] for algo in config.algos],
+        title=f"Behaviour-policy return on {title}, mean over the episodes of {config.seeds} "
+              "runs")
     plot_first_max(first_max, config, out / "first_max_reward.png", title)
-    return pd.read_csv(out / METRICS_FILE)
+    return metrics
 
 
 def plot_first_max(first_max: pd.DataFrame, config: OQLTabularConfig, out_png: Path,

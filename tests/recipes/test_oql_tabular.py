@@ -47,6 +47,7 @@ def test_outputs_and_their_shapes(tmp_path) -> None:
         assert found[algo] == pytest.approx(final[f"train/{algo}/found_max"])
     assert (tmp_path / "learning_curves.png").is_file()
     assert (tmp_path / "first_max_reward.png").is_file()
+    assert (tmp_path / "training_return.png").is_file()
 
 
 def test_same_seed_same_metrics(tmp_path) -> None:
