@@ -65,7 +65,6 @@ ALGOS = ("ql", "oiql", "bql", "oql")
 LABELS = {"ql": "QL", "oiql": "OIQL", "bql": "BQL", "oql": "OQL"}
 MAX_REWARD = {"chain": 1.0, "taxi": 15.0, "frozenlake": 1.0}  # also OIQL's R_max
 EPISODE_STEPS = {"taxi": 300, "frozenlake": 200}  # chain: N + 9
-DEFAULT_STEPS = {"chain": 20_000, "taxi": 100_000, "frozenlake": 100_000}
 EVAL_SEED_OFFSET = 1_000_003
 
 
@@ -75,8 +74,7 @@ class OQLTabularConfig(RecipeConfig):
     chain_length: int = param(50, "States of the chain (env chain).")
     algos: tuple[str, ...] = param(ALGOS, f"Algorithms, any of {ALGOS}.")
     seeds: int = param(64, "Independent runs per algorithm.")
-    steps: int | None = param(None, "Environment steps per run (None: 20,000 on the chain, "
-                                    "100,000 in the maze and on Frozen Lake).")
+    steps: int = param(100_000, "Environment steps per run.")
     gamma: float = param(0.99, "Discount factor.")
     lr: float = param(0.15, "Step size alpha (Table D.1).")
     epsilon: float = param(0.01, "Epsilon of the epsilon-greedy behaviour (Table D.1).")
@@ -93,20 +91,14 @@ class OQLTabularConfig(RecipeConfig):
         require(self.chain_length >= 3, f"chain_length must be >= 3, got {self.chain_length}")
         for name in ("seeds", "eval_every", "eval_episodes"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
-        require(self.budget >= 1, f"steps must be >= 1, got {self.steps}")
-        require(self.budget % self.eval_every == 0,
-                f"steps ({self.budget}) must be a multiple of eval_every ({self.eval_every})")
+        require(self.steps >= 1, f"steps must be >= 1, got {self.steps}")
+        require(self.steps % self.eval_every == 0,
+                f"steps ({self.steps}) must be a multiple of eval_every ({self.eval_every})")
         require(0 <= self.gamma < 1, f"gamma must be in [0, 1), got {self.gamma}")
         require(0 < self.lr <= 1, f"lr must be in (0, 1], got {self.lr}")
         require(0 <= self.epsilon <= 1, f"epsilon must be in [0, 1], got {self.epsilon}")
         require(self.num_tables >= 2, f"num_tables must be >= 2, got {self.num_tables}")
         require(self.eta > 0, f"eta must be > 0, got {self.eta}")
-
-
-    @property
-    def budget(self) -> int:
-        """Environment steps per run: ``steps``, or the task's default."""
-        return self.steps if self.steps is not None else DEFAULT_STEPS[self.env]
 
 
 PRESETS: dict[str, dict] = {
@@ -212,8 +204,8 @@ def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
     eval_rows: list[pd.DataFrame] = []
     start = time.perf_counter()
     with CSVLogger(out / METRICS_FILE) as logger:
-        bar = progress(total=config.budget, enabled=run.progress, desc="oql_tabular")
-        for number in range(1, config.budget + 1):
+        bar = progress(total=config.steps, enabled=run.progress, desc="oql_tabular")
+        for number in range(1, config.steps + 1):
             for learner in learners.values():
                 learner.step(number)
             bar.update(1)
@@ -271,8 +263,8 @@ def plot_first_max(first_max: pd.DataFrame, config: OQLTabularConfig, out_png: P
         labels.append(f"{LABELS[algo]}\n{len(found)}/{len(steps)} found")
     ax.boxplot(data, tick_labels=labels)
     ax.set_ylabel("steps before the largest reward is first observed")
-    ax.set_ylim(0, config.budget)
-    ax.set_title(f"{title}: first largest reward within {config.budget} steps")
+    ax.set_ylim(0, config.steps)
+    ax.set_title(f"{title}: first largest reward within {config.steps} steps")
     ax.grid(alpha=0.3)
     fig.savefig(out_png, format="png", dpi=120)
 

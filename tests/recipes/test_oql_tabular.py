@@ -71,7 +71,6 @@ def test_config_errors_name_the_problem(tmp_path) -> None:
         oql_tabular.OQLTabularConfig(steps=1500, eval_every=1000)
     with pytest.raises(ConfigError, match="distinct"):
         oql_tabular.OQLTabularConfig(algos=("ql", "ql"))
-    assert oql_tabular.OQLTabularConfig(env="taxi").budget == 100_000
     run_recipe(tmp_path, "--preset", "smoke")
     with pytest.raises(ConfigError, match="writes no checkpoint"):
         run_recipe(tmp_path, "--preset", "smoke", "--resume")
