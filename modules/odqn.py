@@ -271,7 +271,8 @@ class ODQNLoss(EnsembleQLoss):
             violated = kl > self.iota_max
             self.violations += violated.sum()
             self.constraints += violated.numel()
-            bonus = optimistic_bonus(optimistic, discount, eta)  # [B]
+            # U(w): the target less its propagated part gamma (mean w - mean v)
+            bonus = bonus_target - discount * (optimistic.mean(-1) - ordinary.amax(-1).mean(-1))
         mask = tensordict.get(self.tensor_keys.bootstrap_mask)
         loss_ordinary = masked_head_loss(q_taken[:, 1:], ordinary_target, mask,
                                          self.loss_function)
