@@ -2,10 +2,11 @@
 
 :class:`EnsembleQNetwork` evaluates ``M`` Q-heads in one vectorised call: every layer after an
 optional shared torso is an :class:`EnsembleLinear`, ``M`` independent weight matrices applied
-by one batched matrix product, so ``M`` heads cost one kernel launch per layer instead of
-``M``. Each head's weights are drawn independently (Glorot uniform, Table D.4), and with
-``exploration_head=True`` head 0 is the exploration head ``Q_E``, whose output layer starts at
-``exploration_init_scale`` times its Glorot draw with zero bias, so that ``Q_E ~ 0`` at first.
+by one batched matrix product over head-major activations ``[M, N, width]``, so ``M`` heads
+cost one kernel launch per layer instead of ``M``. Each head's weights are drawn independently
+(Glorot uniform, Table D.4), and with ``exploration_head=True`` head 0 is the exploration head
+``Q_E``, whose output layer starts at ``exploration_init_scale`` times its Glorot draw with
+zero bias, so that ``Q_E ~ 0`` at first.
 
 Acting (Algorithm 3) and evaluating with an ensemble, on a ``TensorDict`` holding the heads'
 ``action_value [*B, M, A]``:
@@ -45,9 +46,11 @@ __all__ = [
 
 
 class EnsembleLinear(nn.Module):
-    """``M`` independent linear layers: ``x [..., M, in] -> [..., M, out]`` in one ``einsum``.
+    """``M`` independent linear layers, head-major: ``x [M, N, in] -> [M, N, out]`` in one
+    ``baddbmm`` (bias and batched product fused).
 
     Weights ``[M, in, out]`` drawn per head from Glorot's uniform distribution, biases 0.
+    An input shared by the heads can be passed as ``x.expand(M, N, in)`` (a view).
     """
 
     def __init__(self, num_heads: int, in_features: int, out_features: int) -> None:
@@ -61,7 +64,7 @@ class EnsembleLinear(nn.Module):
         self.bias = nn.Parameter(torch.zeros(num_heads, out_features))
 
     def forward(self, x: Tensor) -> Tensor:
-        return torch.einsum("...mi,mio->...mo", x, self.weight) + self.bias
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
 class EnsembleQNetwork(nn.Module):
@@ -97,11 +100,13 @@ class EnsembleQNetwork(nn.Module):
 
     def forward(self, observation: Tensor) -> Tensor:
         features = self.torso(observation) if self.torso is not None else observation
-        h = features.unsqueeze(-2).expand(*features.shape[:-1], self.num_heads,
-                                          features.shape[-1])  # [..., M, D]
+        batch = features.shape[:-1]
+        flat = features.reshape(-1, features.shape[-1])  # [N, D]
+        h = flat.expand(self.num_heads, *flat.shape)  # [M, N, D], a view
         for layer in self.layers[:-1]:
             h = torch.relu(layer(h))
-        return self.layers[-1](h)  # [..., M, A]
+        q = self.layers[-1](h)  # [M, N, A]
+        return q.transpose(0, 1).reshape(*batch, self.num_heads, self.num_actions)
 
 
 def action_values_of(action_value: Tensor, action: Tensor, action_space: str) -> Tensor:

@@ -121,13 +121,21 @@ def exploration_target(next_q: Tensor, next_q_e: Tensor, gamma: float | Tensor,
         ``[...]``: ``gamma (mean_k w_k - mean_k v_k) + U(w)`` with
         ``w_k = max_a (Q~_k + Q_E)(s', a)`` and ``v_k = max_a Q~_k(s', a)``.
     """
+    return _exploration_terms(next_q, next_q_e, gamma, eta)[0]
+
+
+def _exploration_terms(next_q: Tensor, next_q_e: Tensor, gamma: float | Tensor,
+                       eta: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`exploration_target`'s value ``[...]`` with its parts: ``w [..., K]``,
+    ``v [..., K]`` and the bonus ``U(w) [...]``."""
     if next_q.dim() < 2 or next_q_e.shape != next_q.shape[:-2] + next_q.shape[-1:]:
         raise ValueError(f"next_q must be [..., K, A] and next_q_e [..., A]; got "
                          f"{tuple(next_q.shape)} and {tuple(next_q_e.shape)}")
     optimistic = (next_q + next_q_e.unsqueeze(-2)).amax(-1)  # [..., K] w_k
     unbiased = next_q.amax(-1)  # [..., K] v_k
     propagated = _scale(optimistic - unbiased, gamma).mean(-1)  # [...]
-    return propagated + optimistic_bonus(optimistic, gamma, eta)
+    bonus = optimistic_bonus(optimistic, gamma, eta)  # [...]
+    return propagated + bonus, optimistic, unbiased, bonus
 
 
 def belief_kl(next_values: Tensor, gamma: float | Tensor, eta: float) -> Tensor:
@@ -165,14 +173,18 @@ def _log_mean_exp_of_centred(centred: Tensor) -> Tensor:
     """
     centred = centred - centred.mean(-1, keepdim=True)  # [..., M]
     spread = centred.abs().amax(-1)  # [...]
-    tiny = centred.clamp(-_CUMULANT_RANGE, _CUMULANT_RANGE)
-    m2, m3, m4, m5 = ((tiny**k).mean(-1) for k in (2, 3, 4, 5))
-    cumulants = m2 / 2 + m3 / 6 + (m4 - 3 * m2**2) / 24 + (m5 - 10 * m3 * m2) / 120
-    small = centred.clamp(-_SERIES_RANGE, _SERIES_RANGE)
-    series = torch.log1p(torch.expm1(small).mean(-1))
-    general = torch.logsumexp(centred, dim=-1) - math.log(centred.shape[-1])
-    value = torch.where(spread < _CUMULANT_RANGE, cumulants,
-                        torch.where(spread < _SERIES_RANGE, series, general))
+    value = torch.logsumexp(centred, dim=-1) - math.log(centred.shape[-1])  # [...]
+    # a regime is evaluated only when some entry is in it (the ensemble's spread is usually
+    # above 0.5): the result is the same, in a third of the operations
+    if bool((spread < _SERIES_RANGE).any()):
+        small = centred.clamp(-_SERIES_RANGE, _SERIES_RANGE)
+        series = torch.log1p(torch.expm1(small).mean(-1))
+        value = torch.where(spread < _SERIES_RANGE, series, value)
+    if bool((spread < _CUMULANT_RANGE).any()):
+        tiny = centred.clamp(-_CUMULANT_RANGE, _CUMULANT_RANGE)
+        m2, m3, m4, m5 = ((tiny**k).mean(-1) for k in (2, 3, 4, 5))
+        cumulants = m2 / 2 + m3 / 6 + (m4 - 3 * m2**2) / 24 + (m5 - 10 * m3 * m2) / 120
+        value = torch.where(spread < _CUMULANT_RANGE, cumulants, value)
     return value.clamp_min(0.0)
 
 
@@ -262,17 +274,15 @@ class ODQNLoss(EnsembleQLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         q_taken, next_q, reward, discount = self.transition_values(tensordict)
         with torch.no_grad():
-            ordinary, exploration = next_q[:, 1:], next_q[:, 0]  # [B, K, A], [B, A]
             eta = float(self.eta)
-            ordinary_target = reward.unsqueeze(-1) + discount.unsqueeze(-1) * ordinary.amax(-1)
-            bonus_target = exploration_target(ordinary, exploration, discount, eta)  # [B]
-            optimistic = (ordinary + exploration.unsqueeze(-2)).amax(-1)  # [B, K]
+            # [B], w [B, K], v [B, K], U(w) [B]
+            bonus_target, optimistic, unbiased, bonus = _exploration_terms(
+                next_q[:, 1:], next_q[:, 0], discount, eta)
+            ordinary_target = reward.unsqueeze(-1) + discount.unsqueeze(-1) * unbiased
             kl = belief_kl(optimistic, discount, eta)  # [B]
             violated = kl > self.iota_max
             self.violations += violated.sum()
             self.constraints += violated.numel()
-            # U(w): the target less its propagated part gamma (mean w - mean v)
-            bonus = bonus_target - discount * (optimistic.mean(-1) - ordinary.amax(-1).mean(-1))
         mask = tensordict.get(self.tensor_keys.bootstrap_mask)
         loss_ordinary = masked_head_loss(q_taken[:, 1:], ordinary_target, mask,
                                          self.loss_function)

@@ -20,8 +20,8 @@ from modules.ensembles import (
 def test_ensemble_linear_equals_one_matmul_per_head() -> None:
     torch.manual_seed(0)
     layer = EnsembleLinear(4, 3, 5)
-    x = torch.randn(7, 4, 3)  # [B, M, in]
-    expected = torch.stack([x[:, m] @ layer.weight[m] + layer.bias[m] for m in range(4)], 1)
+    x = torch.randn(4, 7, 3)  # [M, N, in]
+    expected = torch.stack([x[m] @ layer.weight[m] + layer.bias[m] for m in range(4)])
     torch.testing.assert_close(layer(x), expected, rtol=1e-6, atol=1e-6)
 
 
