@@ -16,9 +16,10 @@ pendulum policy (a 3-50-1 ReLU MLP, tanh output scaled by 2, deterministic: NOPG
 Tasks: ``pendulum`` (the datasets below, the 3-50-1 policy with torques in [-2, 2]) or
 ``cartpole`` (``pipeline.cartpole``'s random-agent data of ``dmc:cartpole/balance``, the 5-50-1
 policy of ``recipes.nopg_cartpole`` with forces in [-1, 1]; the ``cartpole`` preset takes that
-recipe's settings at n = 10^4 and 10^5). With ``train_updates`` > 0 (cart-pole only) the
-worker then trains on to that many updates in all and reports the greedy 1000-step return
-reached (``eval_episodes`` episodes from the reset states of the same seed as the recipe).
+recipe's kernel settings at n = 10^4 and 10^5, on dm_control's reset data). With
+``train_updates`` > 0 (cart-pole only) the worker then trains on to that many updates in all
+and reports the greedy 1000-step return reached (``eval_episodes`` episodes from the reset
+states of the same seed as the recipe).
 
 Initial states: the bottom state (theta = pi, at rest; the swing-up task), or
 ``num_initial_states`` observations drawn from the dataset. On the random-agent datasets the
@@ -174,7 +175,8 @@ PRESETS: dict[str, dict] = {
     # bottom state, BiCGSTAB breaks down on the adjoint system (see the module docstring).
     "paper": dict(sparse_sizes=(200, 450, 800, 1800, 3200, 10_000, 100_000),
                   initial_states="dataset", repeats=30, time_budget_s=120.0),
-    # recipes.nopg_cartpole's settings; the return after 500 updates (2000 in the recipe).
+    # recipes.nopg_cartpole's kernel settings and 500 updates, on dm_control's reset data
+    # (the recipe's data start the cart in +-0.5).
     "cartpole": dict(task="cartpole", backends=("sparse",), dense_sizes=(),
                      sparse_sizes=(10_000, 100_000), initial_states="reset",
                      num_initial_states=15, gamma=0.99, state_factor=4.0, action_factor=20.0,

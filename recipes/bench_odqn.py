@@ -4,7 +4,8 @@ Each setting builds its loss on the Acrobot shapes (observation 6, 3 actions) wi
 network width (one hidden layer of ``hidden`` ReLU units per head) and a replay buffer of
 ``buffer_size`` random transitions (bootstrap masks drawn on write), then runs ``warmup``
 updates and ``repeats`` timed ones: sample a batch, the loss, backward, gradient clipping and
-an Adam step, as recipes/odqn_acrobot.py updates. Settings:
+an Adam step, as recipes/odqn_acrobot.py updates. The timed updates of the settings are
+interleaved (one of each in turn), so that the ratios hold on a loaded machine. Settings:
 
 - ``dqn``: TorchRL's ``DQNLoss`` on a one-head MLP;
 - ``bdqn``: ``BDQNLoss`` on an ``M``-head ``EnsembleQNetwork`` (the heads in one batched call);
@@ -13,8 +14,8 @@ an Adam step, as recipes/odqn_acrobot.py updates. Settings:
 
 Outputs in ``--out``: ``bench.csv`` (median and interquartile range per setting, the ratio to
 DQN), ``metrics.csv`` (step = setting index), ``config.json``, ``bench_odqn.png`` and a printed
-table. Timings depend on the machine's load: each row records the load average and the torch
-threads used. ``--preset smoke`` takes seconds.
+table. Timings depend on the machine's load: each row records the load average before and
+after and the torch threads used. ``--preset smoke`` takes seconds.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,8 +106,9 @@ def build_loss(algo: str, config: BenchODQNConfig) -> tuple[LossModule, int]:
     return BDQNLoss(value, gamma=0.99), config.num_heads
 
 
-def time_updates(algo: str, config: BenchODQNConfig) -> dict[str, float]:
-    """Median and quartiles (ms) of ``repeats`` full updates of ``algo``."""
+def prepare_update(algo: str, config: BenchODQNConfig) -> tuple[Callable[[], None], int]:
+    """One full update of ``algo`` as a closure (on its own buffer and optimiser) and the
+    loss's number of parameters."""
     seed_everything(config.seed)
     loss, masked = build_loss(algo, config)
     transform = BootstrapMasks(masked, seed=config.seed) if masked else None
@@ -124,17 +126,28 @@ def time_updates(algo: str, config: BenchODQNConfig) -> dict[str, float]:
         torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)
         optimizer.step()
 
-    for _ in range(config.warmup):
-        update()
-    times = []
+    return update, sum(p.numel() for p in loss.parameters())
+
+
+def time_updates(config: BenchODQNConfig) -> dict[str, dict[str, float]]:
+    """Median and quartiles (ms) of ``repeats`` updates of every algorithm, interleaved (one
+    update of each in turn), so that a change of the machine's load hits all alike."""
+    updates = {algo: prepare_update(algo, config) for algo in ALGOS}
+    for update, _ in updates.values():
+        for _ in range(config.warmup):
+            update()
+    times: dict[str, list[float]] = {algo: [] for algo in ALGOS}
     for _ in range(config.repeats):
-        start = time.perf_counter()
-        update()
-        times.append(time.perf_counter() - start)
-    ms = pd.Series(times) * 1e3
-    return {"update_ms_median": ms.median(), "update_ms_q25": ms.quantile(0.25),
-            "update_ms_q75": ms.quantile(0.75),
-            "parameters": sum(p.numel() for p in loss.parameters())}
+        for algo, (update, _) in updates.items():
+            start = time.perf_counter()
+            update()
+            times[algo].append(time.perf_counter() - start)
+    figures = {}
+    for algo, (_, parameters) in updates.items():
+        ms = pd.Series(times[algo]) * 1e3
+        figures[algo] = {"update_ms_median": ms.median(), "update_ms_q25": ms.quantile(0.25),
+                         "update_ms_q75": ms.quantile(0.75), "parameters": parameters}
+    return figures
 
 
 def bench(config: BenchODQNConfig, run: Run) -> pd.DataFrame:
@@ -145,14 +158,17 @@ def bench(config: BenchODQNConfig, run: Run) -> pd.DataFrame:
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
     rows, start = [], time.perf_counter()
+    load_before = os.getloadavg()[0]
+    figures = time_updates(config)
+    load_after = os.getloadavg()[0]
     with CSVLogger(out / METRICS_FILE) as logger:
         for index, algo in enumerate(ALGOS):
-            figures = time_updates(algo, config)
             heads = 1 if algo == "dqn" else config.num_heads
-            rows.append({"algo": algo, "heads": heads, **figures,
+            rows.append({"algo": algo, "heads": heads, **figures[algo],
                          "torch_threads": torch.get_num_threads(),
-                         "load_average_1min": os.getloadavg()[0]})
-            logger.log(index, {f"{algo}/update_ms_median": figures["update_ms_median"],
+                         "load_average_1min_before": load_before,
+                         "load_average_1min_after": load_after})
+            logger.log(index, {f"{algo}/update_ms_median": figures[algo]["update_ms_median"],
                                "time/elapsed_s": time.perf_counter() - start})
     table = pd.DataFrame(rows)
     table["ratio_to_dqn"] = table["update_ms_median"] / table.loc[0, "update_ms_median"]
@@ -183,8 +199,8 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                     default_out="runs/bench_odqn")
     table = bench(run.config, run)
     print(table[["algo", "heads", "update_ms_median", "update_ms_q25", "update_ms_q75",
-                 "ratio_to_dqn", "parameters", "torch_threads",
-                 "load_average_1min"]].to_string(index=False, float_format="%.3f"))
+                 "ratio_to_dqn", "parameters", "torch_threads", "load_average_1min_before",
+                 "load_average_1min_after"]].to_string(index=False, float_format="%.3f"))
     print(f"outputs in {run.out}")
     return table
 

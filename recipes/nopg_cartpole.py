@@ -1,21 +1,32 @@
 """NOPG-D / NOPG-S on dm_control cart-pole balance from random-agent data (thesis 5.3.4).
 
 The dataset (``pipeline.cartpole.cartpole_random_agent``): a uniform random force from
-dm_control's near-upright resets, each episode cut once the pole leaves ``max_angle_deg``
-(3 degrees in the thesis). The policy (one hidden layer of 50 ReLU units, force
-``tanh(f(s))`` in dm_control's [-1, 1]; NOPG-S adds ``sigma = sigmoid(g(s))``) is optimised
-with Adam on the NOPG objective of that dataset, without further interaction. Settings of
-Table B.5 (gamma = 0.99, action factor 20, mu_0 from 15 reset states, 2000 updates) except
-the state bandwidths: 4 times the cross-validated ones (per-dimension cross-validation
-picks bandwidths fit for one dimension, too narrow for the product kernel over five; with
-the thesis's unit factors the return fell to ~500). Evaluation: ``eval_episodes`` greedy 1000-step
-episodes of ``dmc:cartpole/balance`` (dm_control's return, at most 1000).
+near-upright starts, each episode cut once the pole leaves ``max_angle_deg`` (3 degrees in
+the thesis); the cart starts anywhere in ``[-cart_range, cart_range]`` (0.5; dm_control's own
+reset, ``cart_range=0``, puts it in ``[-0.1, 0.1]``). The policy (one hidden layer of 50 ReLU
+units, force ``tanh(f(s))`` in dm_control's [-1, 1]; NOPG-S adds ``sigma = sigmoid(g(s))``)
+is optimised with Adam on the NOPG objective of that dataset, without further interaction.
+Evaluation: ``eval_episodes`` greedy 1000-step episodes of ``dmc:cartpole/balance``
+(dm_control's return, at most 1000).
 
-``cart_range`` starts the data's episodes with the cart anywhere in ``[-cart_range,
-cart_range]`` instead of dm_control's ``[-0.1, 0.1]``, so that the data show the reward fall
-off-centre (at 3000 transitions, seeds 0-4, ``cart_range=0.5``: median return 978.5 after 500
-updates, every seed >= 960, but 669.7 after 2000, below the default data's 714.7; 1.5 spreads
-the data too thin: 135.9 on seed 0).
+Settings: those of Table B.5 (gamma = 0.99, action factor 20, mu_0 from 15 reset states)
+except three, each measured at 3000 transitions (NOPG-D; the ``paper`` preset restores all
+three):
+
+- state bandwidths 4 times the cross-validated ones (per-dimension cross-validation picks
+  bandwidths fit for one dimension, too narrow for the product kernel over five): with the
+  thesis's unit factors the median return over seeds 0-4 was 505.8, with 4 it was 714.7
+  (dm_control's reset data, 2000 updates);
+- data with the cart started in +-0.5, so that they show the reward fall off-centre: on
+  dm_control's reset data the policy drifts out of the data's narrow cart band;
+- 500 updates instead of 2000: the return falls with training while NOPG's own estimate
+  keeps rising (the policy exploits the kernel model where the data are thin). At 2000
+  updates the median over seeds 0-4 was 669.7 on the +-0.5 data (714.7 on dm_control's).
+
+The last two were chosen on seeds 0-4 (after 500 updates: 990.2, 960.2, 996.6, 966.0, 978.5;
+median 978.5) and then checked on fresh seeds 5-9 (258.7, 994.8, 999.2, 994.6, 833.0; median
+994.6). Choosing the update count needed the environment's return on the selection seeds,
+so it is a hyper-parameter fixed in advance, not an offline stopping rule.
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
 ``train/return_estimate``) and ``learning_curve.png``. Return against dataset size over
@@ -58,12 +69,12 @@ RECIPE = "recipes.nopg_cartpole"
 class NOPGCartPoleConfig(RecipeConfig):
     dataset_size: int = param(3000, "Random-agent transitions.")
     max_angle_deg: float = param(3.0, "Episodes of the data are cut past this pole angle.")
-    cart_range: float = param(0.0, "Data episodes start with the cart uniform in "
+    cart_range: float = param(0.5, "Data episodes start with the cart uniform in "
                                    "+-cart_range (0: dm_control's +-0.1).")
     policy: Literal["deterministic", "stochastic"] = param("deterministic",
                                                           "NOPG-D or NOPG-S.")
     gamma: float = param(0.99, "Discount factor (Table B.5).")
-    updates: int = param(2000, "Policy updates (Table B.5).")
+    updates: int = param(500, "Policy updates (Table B.5: 2000; see the docstring).")
     lr: float = param(1e-2, "Adam learning rate.")
     hidden: int = param(50, "ReLU units of the policy's hidden layer.")
     state_factor: tuple[float, ...] = param((4.0, 4.0, 4.0, 4.0, 4.0), "Factors of the "
@@ -95,7 +106,7 @@ class NOPGCartPoleConfig(RecipeConfig):
 PRESETS: dict[str, dict] = {
     "smoke": dict(dataset_size=200, updates=20, eval_every=10, eval_episodes=1),
     "default": {},
-    "paper": {},
+    "paper": dict(cart_range=0.0, updates=2000, state_factor=(1.0, 1.0, 1.0, 1.0, 1.0)),
 }
 
 

@@ -2,7 +2,8 @@
 
 The baselines a practitioner tries first against NOPG (thesis 5.3.4), trained on exactly the
 data ``recipes.nopg_cartpole`` and ``recipes.nopg_mountaincar`` train on for the same seed
-(cart-pole: ``dataset_size`` random-agent transitions; mountain car: the seed's subset of
+(cart-pole: ``dataset_size`` random-agent transitions with the cart started in
+``+-cart_range``, the NOPG recipe's default 0.5 unless set; mountain car: the seed's subset of
 ``demonstrations`` human demonstrations), without any interaction with the environment:
 
 - ``ddpg``: TorchRL's ``DDPGLoss`` on the fixed buffer (target actor and critic, soft
@@ -76,6 +77,8 @@ class OfflineBaselinesConfig(RecipeConfig):
     dataset_size: int = param(3000, "Cart-pole: random-agent transitions.")
     max_angle_deg: float = param(3.0, "Cart-pole: episodes of the data are cut past this "
                                       "pole angle.")
+    cart_range: float = param(0.5, "Cart-pole: data episodes start with the cart uniform in "
+                                   "+-cart_range (0: dm_control's +-0.1).")
     demonstrations: int = param(2, "Mountain car: human demonstrations (the seed's subset).")
     updates: int = param(10_000, "Gradient updates.")
     batch_size: int = param(256, "Transitions per update, sampled uniformly from the data.")
@@ -125,7 +128,8 @@ def load_data(config: OfflineBaselinesConfig) -> TensorDict:
     """The dataset the NOPG recipe of ``config.task`` trains on for ``config.seed``."""
     if config.task == "cartpole":
         return cartpole_random_agent(config.dataset_size, seed=config.seed,
-                                     max_angle_deg=config.max_angle_deg)
+                                     max_angle_deg=config.max_angle_deg,
+                                     cart_range=config.cart_range)
     return mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
 
 

@@ -5,6 +5,7 @@ from pipeline import offline
 from pipeline.cartpole import cartpole_random_agent
 from pipeline.datasets import demonstration_subset, mountaincar_human_demos
 from recipes import offline_baselines
+from recipes.nopg_cartpole import NOPGCartPoleConfig
 from recipes.offline_baselines import OfflineBaselinesConfig, build_loss, load_data
 from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
 
@@ -12,8 +13,14 @@ SMOKE = ["--preset", "smoke", "--no-progress"]
 
 
 def test_baselines_train_on_the_nopg_recipes_data():
+    nopg = NOPGCartPoleConfig()
+    assert OfflineBaselinesConfig().cart_range == nopg.cart_range > 0
     cartpole = load_data(OfflineBaselinesConfig(dataset_size=300, seed=3))
-    assert (cartpole == cartpole_random_agent(300, seed=3)).all()
+    expected = cartpole_random_agent(300, seed=3, max_angle_deg=nopg.max_angle_deg,
+                                     cart_range=nopg.cart_range)
+    assert (cartpole == expected).all()
+    narrow = load_data(OfflineBaselinesConfig(dataset_size=300, seed=3, cart_range=0.0))
+    assert (narrow == cartpole_random_agent(300, seed=3)).all()
     mountaincar = load_data(OfflineBaselinesConfig(task="mountaincar", demonstrations=2, seed=4))
     assert (mountaincar == mountaincar_human_demos(demonstration_subset(2, 4))).all()
 
