@@ -1,7 +1,9 @@
 """DQN, bootstrapped DQN and optimistic DQN on Acrobot (thesis section 7.3, Table D.4).
 
 ``gym:Acrobot-v1`` (Gymnasium: 6-D observation of cosines, sines and velocities, 3 torques,
-reward -1 per step until the tip swings above the bar, at most 500 steps). Settings of
+reward -1 per step until the tip swings above the bar, at most 500 steps; the thesis's
+Acrobot had a 4-D state and 2 actions (appendix D.6), another implementation, so its returns
+compare only roughly with these). Settings of
 Table D.4: 10 heads of one hidden layer of 100 ReLU units, squared-error loss, Adam 1e-3,
 batch 32, replay memory 5000, target network copied every 600 updates, bootstrap masks
 p = 0.5, no epsilon for the ensembles, 250k steps (evaluated every 2500, as Table D.4's 3000
