@@ -194,8 +194,9 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     except (ValueError, KeyError, FileNotFoundError) as err:
         parser.error(str(err))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    table.to_csv(args.out.with_suffix(".csv"), index=False)
-    plot(table, online, args.out.with_suffix(".png"), field_name=args.field, metric=args.metric,
+    # OUT + suffix, not with_suffix: a name such as "range0.5_methods" keeps its dot
+    table.to_csv(f"{args.out}.csv", index=False)
+    plot(table, online, Path(f"{args.out}.png"), field_name=args.field, metric=args.metric,
          title=args.title, reference=reference)
     print(table.to_string(index=False))
     return table

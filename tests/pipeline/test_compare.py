@@ -77,12 +77,13 @@ def test_curves_and_the_cli_write_the_table_and_the_figure(sweep, tmp_path):
     online = compare.curves([Source("online", sweep, {"algo": "b", "dataset_size": "100"})],
                             "eval/return_mean")["online"]
     assert list(online.index) == [10, 20] and list(online["median"]) == [110.0, 111.0]
-    out = tmp_path / "figure" / "sizes"
+    out = tmp_path / "figure" / "sizes_range0.5"  # a dot in the name is kept
     table = compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=a",
                           "--curve", f"B online={sweep}:algo=b,dataset_size=1000",
                           "--reference", "target=150", "--out", str(out)])
-    assert pd.read_csv(out.with_suffix(".csv"))["median"].tolist() == table["median"].tolist()
-    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    csv, png = out.parent / "sizes_range0.5.csv", out.parent / "sizes_range0.5.png"
+    assert pd.read_csv(csv)["median"].tolist() == table["median"].tolist()
+    assert png.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(SystemExit):
         compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=z",
                       "--out", str(out)])
