@@ -21,6 +21,8 @@ from pipeline.envs import make_env
 ENV_NAME = "dmc:cartpole/balance"
 EPISODE_STEPS = 1000  # dm_control's time limit of the task (10 s at 0.01 s per step)
 RAIL_LIMIT = 1.8  # the slider joint's range in dm_control's cartpole.xml
+# the recipes' data start the cart in +-DATA_CART_RANGE (recipes/nopg_cartpole.py says why)
+DATA_CART_RANGE = 0.5
 
 
 def pole_angle(observation: np.ndarray) -> float:

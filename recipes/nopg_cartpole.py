@@ -49,6 +49,7 @@ import torch
 from modules.nopg import NOPGLoss
 from modules.policies import nopg_actor
 from pipeline.cartpole import (
+    DATA_CART_RANGE,
     ENV_NAME,
     EPISODE_STEPS,
     cartpole_random_agent,
@@ -69,8 +70,8 @@ RECIPE = "recipes.nopg_cartpole"
 class NOPGCartPoleConfig(RecipeConfig):
     dataset_size: int = param(3000, "Random-agent transitions.")
     max_angle_deg: float = param(3.0, "Episodes of the data are cut past this pole angle.")
-    cart_range: float = param(0.5, "Data episodes start with the cart uniform in "
-                                   "+-cart_range (0: dm_control's +-0.1).")
+    cart_range: float = param(DATA_CART_RANGE, "Data episodes start with the cart uniform "
+                              "in +-cart_range (0: dm_control's +-0.1).")
     policy: Literal["deterministic", "stochastic"] = param("deterministic",
                                                           "NOPG-D or NOPG-S.")
     gamma: float = param(0.99, "Discount factor (Table B.5).")

@@ -3,8 +3,9 @@
 The baselines a practitioner tries first against NOPG (thesis 5.3.4), trained on exactly the
 data ``recipes.nopg_cartpole`` and ``recipes.nopg_mountaincar`` train on for the same seed
 (cart-pole: ``dataset_size`` random-agent transitions with the cart started in
-``+-cart_range``, the NOPG recipe's default 0.5 unless set; mountain car: the seed's subset of
-``demonstrations`` human demonstrations), without any interaction with the environment:
+``+-cart_range``, by default NOPG's ``pipeline.cartpole.DATA_CART_RANGE`` = 0.5; mountain
+car: the seed's subset of ``demonstrations`` human demonstrations), without any interaction
+with the environment:
 
 - ``ddpg``: TorchRL's ``DDPGLoss`` on the fixed buffer (target actor and critic, soft
   updates). As in the thesis, its figure is the best policy found during training
@@ -48,9 +49,9 @@ from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 
 from modules.policies import nopg_actor
+from pipeline.cartpole import DATA_CART_RANGE, cartpole_random_agent
 from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
 from pipeline.cartpole import EPISODE_STEPS as CARTPOLE_STEPS
-from pipeline.cartpole import cartpole_random_agent
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mountaincar_human_demos
@@ -77,8 +78,8 @@ class OfflineBaselinesConfig(RecipeConfig):
     dataset_size: int = param(3000, "Cart-pole: random-agent transitions.")
     max_angle_deg: float = param(3.0, "Cart-pole: episodes of the data are cut past this "
                                       "pole angle.")
-    cart_range: float = param(0.5, "Cart-pole: data episodes start with the cart uniform in "
-                                   "+-cart_range (0: dm_control's +-0.1).")
+    cart_range: float = param(DATA_CART_RANGE, "Cart-pole: data episodes start with the "
+                              "cart uniform in +-cart_range (0: dm_control's +-0.1).")
     demonstrations: int = param(2, "Mountain car: human demonstrations (the seed's subset).")
     updates: int = param(10_000, "Gradient updates.")
     batch_size: int = param(256, "Transitions per update, sampled uniformly from the data.")
