@@ -107,12 +107,23 @@ def recipe_module(recipe: str) -> str:
 
 
 def override_args(overrides: dict[str, Any]) -> list[str]:
-    """The CLI flags of config overrides: ``{"batch_size": 64}`` -> ``["--batch-size", "64"]``."""
+    """The CLI flags of config overrides: ``{"batch_size": 64}`` -> ``["--batch-size", "64"]``.
+
+    A tuple field takes a tuple or a string of space-separated items: ``{"state_factor":
+    "3 3"}`` and ``{"state_factor": (3, 3)}`` both give ``["--state-factor", "3", "3"]``.
+    """
     args = []
     for name, value in overrides.items():
-        text = ("true" if value else "false") if isinstance(value, bool) else str(value)
-        args += [f"--{name.replace('_', '-')}", text]
+        args += [f"--{name.replace('_', '-')}", *_value_tokens(value)]
     return args
+
+
+def _value_tokens(value: Any) -> list[str]:
+    if isinstance(value, bool):
+        return ["true" if value else "false"]
+    if isinstance(value, (tuple, list)):
+        return [token for item in value for token in _value_tokens(item)]
+    return str(value).split()
 
 
 def sweep_commands(
@@ -358,7 +369,8 @@ def _parser() -> argparse.ArgumentParser:
         "into OUT/summary.csv, OUT/final.csv and OUT/eval_*.png.",
         epilog="example:\n"
         "  python -m pipeline.sweep sac --seeds 0 1 2 --preset smoke --out runs/sac \\\n"
-        "      --vary lr=0.001,0.0003 --vary batch_size=64,256",
+        "      --vary lr=0.001,0.0003 --vary batch_size=64,256\n"
+        "a tuple field's value lists its items with spaces: --vary 'state_factor=3 3,10 10'",
     )
     parser.add_argument("recipe", help="recipe name under recipes/ (e.g. sac) or module path")
     parser.add_argument(

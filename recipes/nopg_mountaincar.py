@@ -8,7 +8,10 @@ Table B.6: gamma = 0.99, state bandwidth factors (1, 1) and action factor 50 on 
 cross-validated bandwidths, mu_0 from 15 states of the environment's reset distribution,
 1500 updates. Evaluation: the mean undiscounted return of ``eval_episodes`` greedy episodes
 of ``gym:MountainCarContinuous-v0`` from its own initial-state distribution, against the
-demonstrator's (mean 82.4, best 90.9 over the ten demonstrations).
+demonstrator's (mean 82.4, best 90.9 over the ten demonstrations). NOPG optimises the
+reward stored with the demonstrations, Gymnasium's; section 5.3.4 says the thesis gave every
+step a reward of -1 instead, which ``--training-reward time`` does (no better on the 4 pairs
+tried: ``results/nopg_mountaincar_2demos_probes.csv``).
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
 ``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``: a demonstration
@@ -62,6 +65,9 @@ class NOPGMountainCarConfig(RecipeConfig):
                                    "from the ten shipped.")
     policy: Literal["deterministic", "stochastic"] = param("deterministic",
                                                           "NOPG-D or NOPG-S.")
+    training_reward: Literal["time", "environment"] = param(
+        "environment", "Reward NOPG optimises: 'time' is -1 per step until the goal (section "
+                       "5.3.4), 'environment' Gymnasium's reward stored in the demonstrations.")
     gamma: float = param(0.99, "Discount factor (Table B.6).")
     updates: int = param(1500, "Policy updates (Table B.6).")
     lr: float = param(1e-2, "Adam learning rate.")
@@ -107,6 +113,15 @@ def reset_states(count: int, seed: int) -> torch.Tensor:
     return torch.as_tensor(np.stack(states), dtype=torch.float32)
 
 
+def with_training_reward(demos: TensorDict, training_reward: str) -> TensorDict:
+    """``demos`` with the reward NOPG optimises: a copy with -1 per step for ``"time"``."""
+    if training_reward == "environment":
+        return demos
+    data = demos.clone()
+    data["next", "reward"] = -torch.ones_like(demos["next", "reward"])
+    return data
+
+
 def demonstration_returns(data: TensorDict) -> dict[int, float]:
     """Undiscounted return of each demonstration in ``data``."""
     episodes = data["episode"]
@@ -118,7 +133,8 @@ def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
     """Optimise the policy on the demonstrations, evaluate, log and checkpoint."""
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
-    data = mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
+    demos = mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
+    data = with_training_reward(demos, config.training_reward)
     actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.policy == "stochastic")
     loss = NOPGLoss(actor, gamma=config.gamma,
@@ -140,7 +156,7 @@ def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
                          out_png=out / "learning_curve.png", labels=[label],
                          title=f"{label} on mountain car, {config.demonstrations} "
                                f"demonstration(s); demonstrator mean {DEMONSTRATOR_MEAN}")
-    _plot_phase_space(data, greedy, out / "phase_space.png", label)
+    _plot_phase_space(demos, greedy, out / "phase_space.png", label)
     return pd.read_csv(out / METRICS_FILE)
 
 

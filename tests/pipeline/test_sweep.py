@@ -16,6 +16,7 @@ from pipeline.sweep import (
     Variant,
     aggregate,
     main,
+    override_args,
     parse_vary,
     run_command,
     run_sweep,
@@ -72,6 +73,12 @@ def test_sweep_commands_argv(tmp_path):
         [*head, "--seed", "0", "--out", f"{out}/big/seed_0", "--no-progress", *big],
         [*head, "--seed", "7", "--out", f"{out}/big/seed_7", "--no-progress", *big],
     ]
+
+
+@pytest.mark.parametrize("value", ["3 3.5", (3, 3.5), [3, "3.5"]])
+def test_a_tuple_field_is_passed_as_one_token_per_item(value):
+    assert override_args({"state_factor": value, "lr": 0.1}) == [
+        "--state-factor", "3", "3.5", "--lr", "0.1"]
 
 
 def test_sweep_commands_take_module_paths_and_make_out_dir_absolute(tmp_path, monkeypatch):

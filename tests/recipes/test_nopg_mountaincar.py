@@ -7,6 +7,7 @@ from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
     demonstration_returns,
     reset_states,
+    with_training_reward,
 )
 from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
 
@@ -26,6 +27,16 @@ def test_demonstration_returns_match_the_shipped_readme():
     values = torch.tensor(list(returns.values()))
     assert sorted(returns) == list(range(10))
     assert round(values.mean().item(), 1) == 82.4 and round(values.max().item(), 1) == 90.9
+
+
+def test_time_reward_is_minus_one_per_step_and_leaves_the_demonstrations_alone():
+    demos = mountaincar_human_demos([3, 4])
+    rewards = demos["next", "reward"].clone()
+    timed = with_training_reward(demos, "time")
+    assert torch.equal(timed["next", "reward"], -torch.ones_like(rewards))
+    assert torch.equal(demos["next", "reward"], rewards)
+    assert torch.equal(timed["observation"], demos["observation"])
+    assert with_training_reward(demos, "environment") is demos
 
 
 def test_same_seed_gives_identical_metrics(tmp_path):
