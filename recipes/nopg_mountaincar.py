@@ -129,19 +129,31 @@ def demonstration_returns(data: TensorDict) -> dict[int, float]:
             for e in episodes.unique()}
 
 
-def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
-    """Optimise the policy on the demonstrations, evaluate, log and checkpoint."""
-    out = prepare_run_dir(run, RECIPE)
-    seed_everything(config.seed)
-    demos = mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
-    data = with_training_reward(demos, config.training_reward)
-    actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
-                               stochastic=config.policy == "stochastic")
-    loss = NOPGLoss(actor, gamma=config.gamma,
+def seed_demonstrations(config: NOPGMountainCarConfig) -> TensorDict:
+    """The ``config.demonstrations`` demonstrations drawn with ``config.seed``."""
+    return mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
+
+
+def make_loss(config: NOPGMountainCarConfig, actor: TensorDictModule) -> NOPGLoss:
+    """NOPG's objective for ``actor`` under ``config`` (bandwidths, mu_0, backend)."""
+    return NOPGLoss(actor, gamma=config.gamma,
                     initial_states=reset_states(config.initial_states, config.seed),
                     state_factor=config.state_factor, action_factor=config.action_factor,
                     backend=config.backend, num_neighbours=config.num_neighbours,
                     policy_samples=config.policy_samples, seed=config.seed)
+
+
+def train(config: NOPGMountainCarConfig,
+          run: Run) -> tuple[pd.DataFrame, TensorDictModule]:
+    """Optimise the policy on the demonstrations, evaluate, log and checkpoint; return the
+    metrics and the greedy policy."""
+    out = prepare_run_dir(run, RECIPE)
+    seed_everything(config.seed)
+    demos = seed_demonstrations(config)
+    data = with_training_reward(demos, config.training_reward)
+    actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
+                               stochastic=config.policy == "stochastic")
+    loss = make_loss(config, actor)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)
     update = gradient_step(loss, lambda: data, [(optimizer, 1)],
@@ -157,7 +169,7 @@ def train(config: NOPGMountainCarConfig, run: Run) -> pd.DataFrame:
                          title=f"{label} on mountain car, {config.demonstrations} "
                                f"demonstration(s); demonstrator mean {DEMONSTRATOR_MEAN}")
     _plot_phase_space(demos, greedy, out / "phase_space.png", label)
-    return pd.read_csv(out / METRICS_FILE)
+    return pd.read_csv(out / METRICS_FILE), greedy
 
 
 def greedy_trajectory(policy: TensorDictModule, initial: np.ndarray) -> np.ndarray:
@@ -204,10 +216,9 @@ def _plot_phase_space(data: TensorDict, policy: TensorDictModule, path, label: s
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     run = parse_cli(NOPGMountainCarConfig, PRESETS, argv, description=__doc__,
                     default_out="runs/nopg_mountaincar")
-    metrics = train(run.config, run)
+    metrics, _ = train(run.config, run)
     config = run.config
-    subset = demonstration_subset(config.demonstrations, config.seed)
-    demos = demonstration_returns(mountaincar_human_demos(subset))
+    demos = demonstration_returns(seed_demonstrations(config))
     used = ", ".join(f"{episode}: {value:.1f}" for episode, value in demos.items())
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     print(f"{label} from {config.demonstrations} demonstration(s) (returns {used}): mean return "

@@ -1,0 +1,209 @@
+"""Does NOPG's return estimate rank mountain-car policies as the environment does?
+
+NOPG climbs its own estimate ``J(pi) = eps_0^T (I - P_pi)^-1 r`` of the demonstrations'
+kernel model (thesis eq. 5.6-5.10), so it can at best reach the policy that this estimate
+rates highest. This recipe trains NOPG as ``recipes.nopg_mountaincar`` does (same preset,
+``seed``, ``demonstrations`` and ``policy``) into ``OUT/nopg``, then scores with the same
+estimator, on the same demonstrations and initial states, NOPG's greedy policy and the
+energy-pumping controllers ``a = tanh(g v)`` (push along the velocity; from rest, left) for
+each gain ``g`` of ``gains``, at every pair of bandwidth factors of ``state_factors``
+(applied to position and velocity) and ``action_factors`` (Table B.6: 1 and 50). Next to
+each estimate: the policy's mean return over ``eval_episodes`` episodes of
+``gym:MountainCarContinuous-v0`` from the NOPG run's evaluation states.
+
+A controller that does better in the environment than NOPG's policy but is rated below it
+shows that NOPG's shortfall is in the estimate (what a kernel model of a few demonstrations
+can tell apart), not in the optimiser: more updates or restarts cannot close it.
+
+Outputs: ``metrics.csv`` (one row: ``eval/<policy>/return_mean`` and
+``estimate/<policy>/state<h>_action<h>``), ``estimates.csv`` (one row per policy and
+setting, with ``better_in_env`` and ``rated_above_nopg``: does it beat NOPG's policy in the
+environment, and in NOPG's estimate) and ``estimates.png`` (each setting's estimate minus
+its estimate of NOPG's policy, against the return in the environment). The run takes
+minutes and writes no checkpoint of its own: ``--resume`` is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import pandas as pd
+import torch
+from tensordict.nn import TensorDictModule
+
+from pipeline.config import ConfigError, RecipeConfig, Run, apply_preset, param, parse_cli, require
+from pipeline.datasets import HUMAN_DEMOS_EPISODES
+from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
+from pipeline.logging import CSVLogger
+from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from recipes import nopg_mountaincar
+from recipes.nopg_mountaincar import (
+    ENV_NAME,
+    MAX_STEPS,
+    NOPGMountainCarConfig,
+    make_loss,
+    seed_demonstrations,
+    with_training_reward,
+)
+
+RECIPE = "recipes.nopg_mountaincar_estimate"
+NOPG = "nopg"
+
+
+@dataclass(frozen=True)
+class NOPGEstimateConfig(RecipeConfig):
+    demonstrations: int = param(2, "Demonstrations NOPG trains on (drawn with the seed).")
+    policy: Literal["deterministic", "stochastic"] = param("deterministic",
+                                                          "NOPG-D or NOPG-S.")
+    gains: tuple[float, ...] = param((1000.0, 30.0), "Gains g of the energy-pumping "
+                                                     "controllers a = tanh(g v).")
+    state_factors: tuple[float, ...] = param((0.5, 1.0, 2.0), "Factors of the cross-validated "
+                                             "state bandwidths the estimate is taken at.")
+    action_factors: tuple[float, ...] = param((9.0, 50.0, 150.0), "Factors of the "
+                                              "cross-validated action bandwidth.")
+    eval_episodes: int = param(20, "Episodes per policy in the environment.")
+
+    def validate(self) -> None:
+        require(1 <= self.demonstrations <= HUMAN_DEMOS_EPISODES,
+                f"demonstrations must be in 1-{HUMAN_DEMOS_EPISODES}, got "
+                f"{self.demonstrations}")
+        for name in ("gains", "state_factors", "action_factors"):
+            values = getattr(self, name)
+            require(len(values) >= 1 and min(values) > 0,
+                    f"{name} needs at least one value, all > 0; got {values}")
+        require(self.eval_episodes >= 1, f"eval_episodes must be >= 1, got {self.eval_episodes}")
+
+
+PRESETS: dict[str, dict] = {
+    "smoke": dict(gains=(30.0,), state_factors=(1.0,), action_factors=(50.0,),
+                  eval_episodes=2),
+    "default": {},
+    "paper": {},
+}
+
+
+class PumpingController(torch.nn.Module):
+    """``a = tanh(gain v)`` from a mountain-car observation ``[B, 2]`` (position, velocity):
+    push along the velocity to pump energy into the swing; at rest, push left."""
+
+    def __init__(self, gain: float) -> None:
+        super().__init__()
+        self.gain = gain
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        velocity = observation[..., 1:2]  # [B, 1]
+        return torch.where(velocity == 0, -1.0, torch.tanh(self.gain * velocity))
+
+
+def nopg_config(config: NOPGEstimateConfig, preset: str) -> NOPGMountainCarConfig:
+    """The ``recipes.nopg_mountaincar`` config of the NOPG run this check scores."""
+    return apply_preset(NOPGMountainCarConfig, nopg_mountaincar.PRESETS, preset,
+                        seed=config.seed, demonstrations=config.demonstrations,
+                        policy=config.policy)
+
+
+def estimate(base: NOPGMountainCarConfig, policy: TensorDictModule, data,
+             state_factor: float, action_factor: float) -> float:
+    """NOPG's return estimate of ``policy`` on ``data`` with the factors replaced."""
+    config = dataclasses.replace(base, state_factor=(state_factor, state_factor),
+                                 action_factor=action_factor)
+    with torch.no_grad():
+        return make_loss(config, policy)(data)["return_estimate"].item()
+
+
+def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
+    """Train NOPG, score it and the controllers; write the tables and the plot."""
+    if run.resume:
+        raise ConfigError(f"{RECIPE} writes no checkpoint (it takes minutes): start it again "
+                          "with --overwrite instead of --resume")
+    out = prepare_run_dir(run, RECIPE)
+    start = time.perf_counter()
+    base = nopg_config(config, run.preset)
+    nopg_run = Run(config=base, preset=run.preset, out=out / "nopg", resume=False,
+                   overwrite=run.overwrite, progress=run.progress)
+    _, greedy = nopg_mountaincar.train(base, nopg_run)
+    policies = {NOPG: greedy}
+    for gain in config.gains:
+        policies[f"pump_g{gain:g}"] = TensorDictModule(PumpingController(gain),
+                                                       ["observation"], ["action"])
+    data = with_training_reward(seed_demonstrations(base), base.training_reward)
+    eval_env = make_env(ENV_NAME)
+    rows = []
+    for name, policy in policies.items():
+        returns = evaluate_policy(eval_env, policy, episodes=config.eval_episodes,
+                                  max_steps=MAX_STEPS, seed=base.seed)
+        for state_factor, action_factor in itertools.product(config.state_factors,
+                                                             config.action_factors):
+            rows.append(dict(policy=name, env_return=returns.mean().item(),
+                             state_factor=state_factor, action_factor=action_factor,
+                             return_estimate=estimate(base, policy, data, state_factor,
+                                                      action_factor)))
+    table = pd.DataFrame(rows)
+    setting = ["state_factor", "action_factor"]
+    reference = table.loc[table.policy == NOPG, [*setting, "env_return", "return_estimate"]]
+    table = table.merge(reference, on=setting, suffixes=("", "_nopg"))
+    table["estimate_minus_nopg"] = table.return_estimate - table.return_estimate_nopg
+    table["rated_above_nopg"] = table.estimate_minus_nopg > 0
+    table["better_in_env"] = table.env_return > table.env_return_nopg
+    table = table.drop(columns=["env_return_nopg", "return_estimate_nopg"])
+    table.to_csv(out / "estimates.csv", index=False)
+    row = {f"eval/{name}/return_mean": group.env_return.iloc[0]
+           for name, group in table.groupby("policy", sort=False)}
+    row |= {f"estimate/{r.policy}/state{r.state_factor:g}_action{r.action_factor:g}":
+            r.return_estimate for r in table.itertuples()}
+    row["time/elapsed_s"] = time.perf_counter() - start
+    with CSVLogger(out / METRICS_FILE) as logger:
+        logger.log(base.updates, row)
+    _plot(table, out / "estimates.png", base)
+    return table
+
+
+def _plot(table: pd.DataFrame, path: Path, base: NOPGMountainCarConfig) -> None:
+    from matplotlib.figure import Figure  # imported here: matplotlib is slow to import
+
+    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    ax = fig.subplots()
+    for (state_factor, action_factor), group in table.groupby(["state_factor",
+                                                                "action_factor"]):
+        group = group.sort_values("env_return")
+        ax.plot(group.env_return, group.estimate_minus_nopg, marker="o",
+                label=f"state x{state_factor:g}, action x{action_factor:g}")
+    for name, group in table.groupby("policy"):
+        ax.annotate(name, (group.env_return.iloc[0], group.estimate_minus_nopg.max()),
+                    textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8)
+    ax.axhline(0.0, color="grey", linewidth=0.8)
+    ax.set_xlabel("mean return in the environment")
+    ax.set_ylabel("NOPG estimate minus its estimate of NOPG's policy")
+    ax.set_title(f"NOPG's estimate against the environment: seed {base.seed}, "
+                 f"{base.demonstrations} demonstration(s)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+
+
+def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
+    run = parse_cli(NOPGEstimateConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/nopg_mountaincar_estimate")
+    table = train(run.config, run)
+    at = table[(table.state_factor == 1.0) & (table.action_factor == 50.0)]
+    for r in (at if len(at) else table).itertuples():
+        print(f"{r.policy:>12}: return {r.env_return:7.2f} in the environment, NOPG estimate "
+              f"{r.return_estimate:8.3f} (state x{r.state_factor:g}, action "
+              f"x{r.action_factor:g})")
+    better = table[(table.policy != NOPG) & table.better_in_env]
+    print(f"{int((~better.rated_above_nopg).sum())} of {len(better)} (controller, setting) "
+          f"pairs that do better than NOPG's policy in the environment are rated below it; "
+          f"outputs in {run.out}")
+    return table
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

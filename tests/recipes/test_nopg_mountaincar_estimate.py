@@ -1,0 +1,55 @@
+import math
+
+import pandas as pd
+import pytest
+import torch
+
+from pipeline.config import ConfigError
+from recipes import nopg_mountaincar_estimate as check
+from recipes.nopg_mountaincar_estimate import NOPGEstimateConfig, PumpingController
+
+
+def run_check(tmp_path, *args):
+    return check.main(["--preset", "smoke", "--no-progress", "--out", str(tmp_path / "run"),
+                       *args])
+
+
+def test_pumping_controller_pushes_along_the_velocity_and_left_from_rest():
+    observation = torch.tensor([[-0.5, 0.0], [-0.5, 0.01], [0.2, -0.02]])  # [3, 2]
+    action = PumpingController(30.0)(observation)  # [3, 1]
+    expected = torch.tensor([[-1.0], [math.tanh(0.3)], [math.tanh(-0.6)]])
+    assert action.shape == (3, 1)
+    assert torch.allclose(action, expected, atol=1e-6)
+
+
+def test_table_scores_every_policy_at_every_setting_against_nopgs_own_run(tmp_path):
+    table = run_check(tmp_path, "--gains", "30", "1000", "--state-factors", "1", "2")
+    assert sorted(table.policy.unique()) == ["nopg", "pump_g1000", "pump_g30"]
+    assert len(table) == 3 * 2  # policies x (state factor, action factor) settings
+    assert table.return_estimate.map(math.isfinite).all()
+    nopg = table[table.policy == "nopg"]
+    assert (nopg.estimate_minus_nopg == 0).all() and not nopg.rated_above_nopg.any()
+    assert not nopg.better_in_env.any()
+    # the environment returns come from the NOPG run's own evaluation episodes
+    run_metrics = pd.read_csv(tmp_path / "run" / "nopg" / "metrics.csv")
+    assert nopg.env_return.iloc[0] == pytest.approx(run_metrics["eval/return_mean"].iloc[-1])
+    written = pd.read_csv(tmp_path / "run" / "estimates.csv")
+    assert written.shape == table.shape
+    metrics = pd.read_csv(tmp_path / "run" / "metrics.csv")
+    assert metrics["estimate/pump_g30/state2_action50"].iloc[0] == pytest.approx(
+        table.set_index(["policy", "state_factor"]).loc[("pump_g30", 2.0), "return_estimate"])
+
+
+def test_same_seed_gives_the_same_table(tmp_path):
+    a = run_check(tmp_path / "a", "--seed", "3")
+    b = run_check(tmp_path / "b", "--seed", "3")
+    pd.testing.assert_frame_equal(a, b)
+
+
+def test_bad_config_and_resume_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match="gains needs at least one value"):
+        NOPGEstimateConfig(gains=())
+    with pytest.raises(ConfigError, match="action_factors needs at least one value"):
+        NOPGEstimateConfig(action_factors=(50.0, -1.0))
+    with pytest.raises(ConfigError, match="writes no checkpoint"):
+        run_check(tmp_path, "--resume")
