@@ -180,8 +180,9 @@ def _plot(table: pd.DataFrame, path: Path, base: NOPGMountainCarConfig) -> None:
         ax.annotate(name, (group.env_return.iloc[0], group.estimate_minus_nopg.max()),
                     textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8)
     ax.axhline(0.0, color="grey", linewidth=0.8)
+    ax.set_yscale("symlog", linthresh=0.1)  # the settings' estimates differ in scale
     ax.set_xlabel("mean return in the environment")
-    ax.set_ylabel("NOPG estimate minus its estimate of NOPG's policy")
+    ax.set_ylabel("NOPG estimate minus its estimate of NOPG's policy (symlog)")
     ax.set_title(f"NOPG's estimate against the environment: seed {base.seed}, "
                  f"{base.demonstrations} demonstration(s)")
     ax.legend(fontsize=7)
