@@ -36,6 +36,7 @@ from typing import Literal
 
 import pandas as pd
 import torch
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from pipeline.config import ConfigError, RecipeConfig, Run, apply_preset, param, parse_cli, require
@@ -110,7 +111,7 @@ def nopg_config(config: NOPGEstimateConfig, preset: str) -> NOPGMountainCarConfi
                         policy=config.policy)
 
 
-def estimate(base: NOPGMountainCarConfig, policy: TensorDictModule, data,
+def estimate(base: NOPGMountainCarConfig, policy: TensorDictModule, data: TensorDict,
              state_factor: float, action_factor: float) -> float:
     """NOPG's return estimate of ``policy`` on ``data`` with the factors replaced."""
     config = dataclasses.replace(base, state_factor=(state_factor, state_factor),
