@@ -195,7 +195,9 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     run = parse_cli(NOPGEstimateConfig, PRESETS, argv, description=__doc__,
                     default_out="runs/nopg_mountaincar_estimate")
     table = train(run.config, run)
-    at = table[(table.state_factor == 1.0) & (table.action_factor == 50.0)]
+    trained_at = nopg_config(run.config, run.preset)  # the factors NOPG trained with
+    at = table[(table.state_factor == trained_at.state_factor[0])
+               & (table.action_factor == trained_at.action_factor)]
     for r in (at if len(at) else table).itertuples():
         print(f"{r.policy:>12}: return {r.env_return:7.2f} in the environment, NOPG estimate "
               f"{r.return_estimate:8.3f} (state x{r.state_factor:g}, action "
