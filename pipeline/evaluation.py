@@ -1,4 +1,5 @@
-"""Policy evaluation: undiscounted returns of whole episodes with the policy's greedy action."""
+"""Policy evaluation: undiscounted returns (and lengths) of whole episodes with the policy's
+greedy action."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 
 
-@torch.no_grad()
 def evaluate_policy(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], *,
                     episodes: int, max_steps: int, seed: int) -> torch.Tensor:
     """Returns ``[episodes]`` of ``policy`` run deterministically (its mode) in ``env``.
@@ -19,12 +19,23 @@ def evaluate_policy(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictB
     evaluates exactly like an uninterrupted one. An episode ends when the environment says
     done or after ``max_steps`` steps.
     """
+    return evaluate_episodes(env, policy, episodes=episodes, max_steps=max_steps,
+                             seed=seed)[0]
+
+
+@torch.no_grad()
+def evaluate_episodes(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase], *,
+                      episodes: int, max_steps: int, seed: int
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`evaluate_policy`'s returns ``[episodes]`` and the episodes' lengths in steps
+    ``[episodes]`` (int64)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     env.set_seed(seed)
-    returns = []
+    returns, lengths = [], []
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             rollout = env.rollout(max_steps, policy, break_when_any_done=True)
             returns.append(rollout["next", "reward"].sum())
-    return torch.stack(returns)
+            lengths.append(rollout.shape[-1])
+    return torch.stack(returns), torch.tensor(lengths)

@@ -15,18 +15,28 @@ A controller that does better in the environment than NOPG's policy but is rated
 shows that NOPG's shortfall is in the estimate (what a kernel model of a few demonstrations
 can tell apart), not in the optimiser: more updates or restarts cannot close it.
 
+Why it misranks shows in how long each policy takes to reach the goal. A reward of 1 per
+step is worth ``(1 - gamma^T) / (1 - gamma)`` over an episode of ``T`` steps; the kernel
+model's counterpart is the mass of its discounted state visitation ``sum_i mu_i``. The table
+puts the two side by side (``env_discounted_steps``, ``model_discounted_steps``), with the
+episode length equivalent to the model's figure (``model_equivalent_steps``, inf when the
+model's chain never reaches the goal) next to the mean length in the environment
+(``env_steps``).
+
 Outputs: ``metrics.csv`` (one row: ``eval/<policy>/return_mean`` and
 ``estimate/<policy>/state<h>_action<h>``), ``estimates.csv`` (one row per policy and
 setting, with ``better_in_env`` and ``rated_above_nopg``: does it beat NOPG's policy in the
-environment, and in NOPG's estimate) and ``estimates.png`` (each setting's estimate minus
-its estimate of NOPG's policy, against the return in the environment). The run takes
-minutes and writes no checkpoint of its own: ``--resume`` is refused.
+environment, and in NOPG's estimate; and the step counts above) and ``estimates.png`` (each
+setting's estimate minus its estimate of NOPG's policy, against the return in the
+environment). The run takes minutes and writes no checkpoint of its own: ``--resume`` is
+refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -42,7 +52,7 @@ from tensordict.nn import TensorDictModule
 from pipeline.config import ConfigError, RecipeConfig, Run, apply_preset, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES
 from pipeline.envs import make_env
-from pipeline.evaluation import evaluate_policy
+from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import CSVLogger
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 from recipes import nopg_mountaincar
@@ -112,12 +122,30 @@ def nopg_config(config: NOPGEstimateConfig, preset: str) -> NOPGMountainCarConfi
 
 
 def estimate(base: NOPGMountainCarConfig, policy: TensorDictModule, data: TensorDict,
-             state_factor: float, action_factor: float) -> float:
-    """NOPG's return estimate of ``policy`` on ``data`` with the factors replaced."""
+             state_factor: float, action_factor: float) -> tuple[float, float]:
+    """NOPG's return estimate of ``policy`` on ``data`` with the factors replaced, and the
+    model's discounted steps ``sum_i mu_i`` (see :func:`discounted_steps`)."""
     config = dataclasses.replace(base, state_factor=(state_factor, state_factor),
                                  action_factor=action_factor)
     with torch.no_grad():
-        return make_loss(config, policy)(data)["return_estimate"].item()
+        out = make_loss(config, policy)(data)
+    return out["return_estimate"].item(), out["mu"].sum().item()
+
+
+def discounted_steps(lengths: torch.Tensor, gamma: float) -> float:
+    """Mean of ``sum_{t<T} gamma^t = (1 - gamma^T) / (1 - gamma)`` over episode lengths ``T``.
+
+    The kernel model's counterpart is the mass of its discounted state visitation,
+    ``sum_i mu_i = eps_0^T (I - P)^-1 1``: both are what a reward of 1 per step is worth.
+    """
+    return ((1 - gamma ** lengths.to(torch.float64)) / (1 - gamma)).mean().item()
+
+
+def equivalent_steps(discounted: float, gamma: float) -> float:
+    """The episode length ``T`` whose ``(1 - gamma^T) / (1 - gamma)`` is ``discounted``
+    (inf when it reaches ``1 / (1 - gamma)``: the model never terminates)."""
+    remaining = 1 - (1 - gamma) * discounted
+    return math.log(remaining) / math.log(gamma) if remaining > 0 else math.inf
 
 
 def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
@@ -139,14 +167,19 @@ def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
     eval_env = make_env(ENV_NAME)
     rows = []
     for name, policy in policies.items():
-        returns = evaluate_policy(eval_env, policy, episodes=config.eval_episodes,
-                                  max_steps=MAX_STEPS, seed=base.seed)
+        returns, lengths = evaluate_episodes(eval_env, policy, episodes=config.eval_episodes,
+                                             max_steps=MAX_STEPS, seed=base.seed)
         for state_factor, action_factor in itertools.product(config.state_factors,
                                                              config.action_factors):
+            return_estimate, model_steps = estimate(base, policy, data, state_factor,
+                                                    action_factor)
             rows.append(dict(policy=name, env_return=returns.mean().item(),
                              state_factor=state_factor, action_factor=action_factor,
-                             return_estimate=estimate(base, policy, data, state_factor,
-                                                      action_factor)))
+                             return_estimate=return_estimate,
+                             env_steps=lengths.double().mean().item(),
+                             env_discounted_steps=discounted_steps(lengths, base.gamma),
+                             model_discounted_steps=model_steps,
+                             model_equivalent_steps=equivalent_steps(model_steps, base.gamma)))
     table = pd.DataFrame(rows)
     setting = ["state_factor", "action_factor"]
     reference = table.loc[table.policy == NOPG, [*setting, "env_return", "return_estimate"]]
@@ -199,9 +232,10 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     at = table[(table.state_factor == trained_at.state_factor[0])
                & (table.action_factor == trained_at.action_factor)]
     for r in (at if len(at) else table).itertuples():
-        print(f"{r.policy:>12}: return {r.env_return:7.2f} in the environment, NOPG estimate "
-              f"{r.return_estimate:8.3f} (state x{r.state_factor:g}, action "
-              f"x{r.action_factor:g})")
+        print(f"{r.policy:>12}: return {r.env_return:7.2f} in {r.env_steps:5.1f} steps in the "
+              f"environment, NOPG estimate {r.return_estimate:8.3f} in "
+              f"{r.model_equivalent_steps:7.1f} equivalent steps (state x{r.state_factor:g}, "
+              f"action x{r.action_factor:g})")
     better = table[(table.policy != NOPG) & table.better_in_env]
     print(f"{int((~better.rated_above_nopg).sum())} of {len(better)} (controller, setting) "
           f"pairs that do better than NOPG's policy in the environment are rated below it; "

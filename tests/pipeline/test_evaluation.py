@@ -5,7 +5,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule, QValueActor
 
 from pipeline.envs import make_env
-from pipeline.evaluation import evaluate_policy
+from pipeline.evaluation import evaluate_episodes, evaluate_policy
 
 
 def zero_torque():
@@ -30,6 +30,25 @@ def test_max_steps_caps_an_episode():
     capped = evaluate_policy(env, zero_torque(), episodes=1, max_steps=4, seed=0)
     env.set_seed(0)
     assert torch.equal(capped[0], env.rollout(4, zero_torque())["next", "reward"].sum())
+
+
+def test_episode_lengths_count_the_steps_up_to_termination_or_the_cap():
+    env = make_env("gym:MountainCarContinuous-v0")
+    push_right = TensorDictModule(lambda obs: torch.ones(*obs.shape[:-1], 1), ["observation"],
+                                  ["action"])
+    returns, lengths = evaluate_episodes(env, push_right, episodes=2, max_steps=40, seed=0)
+    assert lengths.tolist() == [40, 40]  # pushing right alone cannot reach the goal in 40
+    assert torch.allclose(returns, torch.full((2,), -0.1 * 40))  # -0.1 a^2 per step
+    assert torch.equal(evaluate_policy(env, push_right, episodes=2, max_steps=40, seed=0),
+                       returns)
+    pump = TensorDictModule(lambda obs: torch.tanh(1000 * obs[..., 1:]), ["observation"],
+                            ["action"])
+    env.set_seed(0)
+    rollout = env.rollout(500, pump)
+    assert rollout["next", "terminated"][-1].item()  # pumping reaches the goal
+    returns, lengths = evaluate_episodes(env, pump, episodes=1, max_steps=500, seed=0)
+    assert lengths.tolist() == [rollout.shape[0]]
+    assert torch.equal(returns[0], rollout["next", "reward"].sum())
 
 
 def test_epsilon_greedy_policy_is_evaluated_greedily():

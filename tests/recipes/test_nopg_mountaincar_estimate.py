@@ -3,10 +3,22 @@ import math
 import pandas as pd
 import pytest
 import torch
+from tensordict.nn import TensorDictModule
 
 from pipeline.config import ConfigError
 from recipes import nopg_mountaincar_estimate as check
-from recipes.nopg_mountaincar_estimate import NOPGEstimateConfig, PumpingController
+from recipes.nopg_mountaincar import (
+    MAX_STEPS,
+    NOPGMountainCarConfig,
+    seed_demonstrations,
+    with_training_reward,
+)
+from recipes.nopg_mountaincar_estimate import (
+    NOPGEstimateConfig,
+    PumpingController,
+    discounted_steps,
+    equivalent_steps,
+)
 
 
 def run_check(tmp_path, *args):
@@ -33,11 +45,31 @@ def test_table_scores_every_policy_at_every_setting_against_nopgs_own_run(tmp_pa
     # the environment returns come from the NOPG run's own evaluation episodes
     run_metrics = pd.read_csv(tmp_path / "run" / "nopg" / "metrics.csv")
     assert nopg.env_return.iloc[0] == pytest.approx(run_metrics["eval/return_mean"].iloc[-1])
+    for r in table.itertuples():  # the step counts of the environment and of the model
+        assert 1 <= r.env_steps <= MAX_STEPS and r.env_discounted_steps <= r.env_steps
+        assert r.model_equivalent_steps == pytest.approx(
+            equivalent_steps(r.model_discounted_steps, 0.99))
     written = pd.read_csv(tmp_path / "run" / "estimates.csv")
     assert written.shape == table.shape
     metrics = pd.read_csv(tmp_path / "run" / "metrics.csv")
     assert metrics["estimate/pump_g30/state2_action50"].iloc[0] == pytest.approx(
         table.set_index(["policy", "state_factor"]).loc[("pump_g30", 2.0), "return_estimate"])
+
+
+def test_discounted_steps_and_their_equivalent_episode_length():
+    # (1 - 0.5^1) / 0.5 = 1 and (1 - 0.5^3) / 0.5 = 1.75
+    assert discounted_steps(torch.tensor([1, 3]), 0.5) == pytest.approx(1.375)
+    assert equivalent_steps(1.75, 0.5) == pytest.approx(3.0)
+    assert equivalent_steps(2.0, 0.5) == math.inf  # 1 / (1 - gamma): never terminates
+
+
+def test_model_steps_are_minus_the_estimate_of_a_reward_of_minus_one_per_step():
+    base = NOPGMountainCarConfig(seed=1, initial_states=3)
+    data = with_training_reward(seed_demonstrations(base), "time")
+    policy = TensorDictModule(PumpingController(30.0), ["observation"], ["action"])
+    return_estimate, model_steps = check.estimate(base, policy, data, 1.0, 50.0)
+    assert 1.0 < model_steps < 100.0  # 1 / (1 - 0.99): the chain reaches the goal
+    assert return_estimate == pytest.approx(-model_steps, rel=1e-9)
 
 
 def test_same_seed_gives_the_same_table(tmp_path):
