@@ -9,7 +9,9 @@ energy-pumping controllers ``a = tanh(g v)`` (push along the velocity; from rest
 each gain ``g`` of ``gains``, at every pair of bandwidth factors of ``state_factors``
 (applied to position and velocity) and ``action_factors`` (Table B.6: 1 and 50). Next to
 each estimate: the policy's mean return over ``eval_episodes`` episodes of
-``gym:MountainCarContinuous-v0`` from the NOPG run's evaluation states.
+``gym:MountainCarContinuous-v0`` from the NOPG run's evaluation states, undiscounted (the
+return NOPG is judged by) and discounted by NOPG's gamma (the return the estimate estimates,
+from the evaluation states rather than mu_0's samples).
 
 A controller that does better in the environment than NOPG's policy but is rated below it
 shows that NOPG's shortfall is in the estimate (what a kernel model of a few demonstrations
@@ -26,7 +28,8 @@ model's chain never reaches the goal) next to the mean length in the environment
 Outputs: ``metrics.csv`` (one row: ``eval/<policy>/return_mean`` and
 ``estimate/<policy>/state<h>_action<h>``), ``estimates.csv`` (one row per policy and
 setting, with ``better_in_env`` and ``rated_above_nopg``: does it beat NOPG's policy in the
-environment, and in NOPG's estimate; and the step counts above) and ``estimates.png`` (each
+environment, and in NOPG's estimate; ``better_discounted_in_env``: is its discounted
+return higher; and the step counts above) and ``estimates.png`` (each
 setting's estimate minus its estimate of NOPG's policy, against the return in the
 environment). The run takes minutes and writes no checkpoint of its own: ``--resume`` is
 refused.
@@ -167,27 +170,33 @@ def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
     eval_env = make_env(ENV_NAME)
     rows = []
     for name, policy in policies.items():
-        returns, lengths = evaluate_episodes(eval_env, policy, episodes=config.eval_episodes,
-                                             max_steps=MAX_STEPS, seed=base.seed)
+        episodes = evaluate_episodes(eval_env, policy, episodes=config.eval_episodes,
+                                     max_steps=MAX_STEPS, seed=base.seed, gamma=base.gamma)
         for state_factor, action_factor in itertools.product(config.state_factors,
                                                              config.action_factors):
             return_estimate, model_steps = estimate(base, policy, data, state_factor,
                                                     action_factor)
-            rows.append(dict(policy=name, env_return=returns.mean().item(),
+            rows.append(dict(policy=name, env_return=episodes.returns.mean().item(),
                              state_factor=state_factor, action_factor=action_factor,
                              return_estimate=return_estimate,
-                             env_steps=lengths.double().mean().item(),
-                             env_discounted_steps=discounted_steps(lengths, base.gamma),
+                             env_discounted_return=episodes.discounted_returns.mean().item(),
+                             env_steps=episodes.lengths.double().mean().item(),
+                             env_discounted_steps=discounted_steps(episodes.lengths,
+                                                                   base.gamma),
                              model_discounted_steps=model_steps,
                              model_equivalent_steps=equivalent_steps(model_steps, base.gamma)))
     table = pd.DataFrame(rows)
     setting = ["state_factor", "action_factor"]
-    reference = table.loc[table.policy == NOPG, [*setting, "env_return", "return_estimate"]]
+    reference = table.loc[table.policy == NOPG, [*setting, "env_return",
+                                                 "env_discounted_return", "return_estimate"]]
     table = table.merge(reference, on=setting, suffixes=("", "_nopg"))
     table["estimate_minus_nopg"] = table.return_estimate - table.return_estimate_nopg
     table["rated_above_nopg"] = table.estimate_minus_nopg > 0
     table["better_in_env"] = table.env_return > table.env_return_nopg
-    table = table.drop(columns=["env_return_nopg", "return_estimate_nopg"])
+    table["better_discounted_in_env"] = (table.env_discounted_return
+                                         > table.env_discounted_return_nopg)
+    table = table.drop(columns=["env_return_nopg", "env_discounted_return_nopg",
+                                "return_estimate_nopg"])
     table.to_csv(out / "estimates.csv", index=False)
     row = {f"eval/{name}/return_mean": group.env_return.iloc[0]
            for name, group in table.groupby("policy", sort=False)}
@@ -232,14 +241,18 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     at = table[(table.state_factor == trained_at.state_factor[0])
                & (table.action_factor == trained_at.action_factor)]
     for r in (at if len(at) else table).itertuples():
-        print(f"{r.policy:>12}: return {r.env_return:7.2f} in {r.env_steps:5.1f} steps in the "
+        print(f"{r.policy:>12}: return {r.env_return:7.2f} (discounted "
+              f"{r.env_discounted_return:6.2f}) in {r.env_steps:5.1f} steps in the "
               f"environment, NOPG estimate {r.return_estimate:8.3f} in "
               f"{r.model_equivalent_steps:7.1f} equivalent steps (state x{r.state_factor:g}, "
               f"action x{r.action_factor:g})")
-    better = table[(table.policy != NOPG) & table.better_in_env]
-    print(f"{int((~better.rated_above_nopg).sum())} of {len(better)} (controller, setting) "
-          f"pairs that do better than NOPG's policy in the environment are rated below it; "
-          f"outputs in {run.out}")
+    for column, what in (("better_in_env", "return"), ("better_discounted_in_env",
+                                                       "discounted return")):
+        better = table[(table.policy != NOPG) & table[column]]
+        print(f"{int((~better.rated_above_nopg).sum())} of {len(better)} (controller, "
+              f"setting) pairs with a higher {what} than NOPG's policy in the environment "
+              f"are rated below it")
+    print(f"outputs in {run.out}")
     return table
 
 

@@ -32,23 +32,31 @@ def test_max_steps_caps_an_episode():
     assert torch.equal(capped[0], env.rollout(4, zero_torque())["next", "reward"].sum())
 
 
-def test_episode_lengths_count_the_steps_up_to_termination_or_the_cap():
+def test_episodes_have_their_lengths_and_discounted_returns():
     env = make_env("gym:MountainCarContinuous-v0")
     push_right = TensorDictModule(lambda obs: torch.ones(*obs.shape[:-1], 1), ["observation"],
                                   ["action"])
-    returns, lengths = evaluate_episodes(env, push_right, episodes=2, max_steps=40, seed=0)
-    assert lengths.tolist() == [40, 40]  # pushing right alone cannot reach the goal in 40
-    assert torch.allclose(returns, torch.full((2,), -0.1 * 40))  # -0.1 a^2 per step
+    episodes = evaluate_episodes(env, push_right, episodes=2, max_steps=40, seed=0, gamma=0.5)
+    assert episodes.lengths.tolist() == [40, 40]  # pushing right alone cannot reach the goal
+    assert torch.allclose(episodes.returns, torch.full((2,), -0.1 * 40))  # -0.1 a^2 per step
+    discounted = -0.1 * (1 - 0.5 ** 40) / (1 - 0.5)  # sum_{t<40} 0.5^t (-0.1)
+    assert torch.allclose(episodes.discounted_returns,
+                          torch.full((2,), discounted, dtype=torch.float64))
     assert torch.equal(evaluate_policy(env, push_right, episodes=2, max_steps=40, seed=0),
-                       returns)
+                       episodes.returns)
     pump = TensorDictModule(lambda obs: torch.tanh(1000 * obs[..., 1:]), ["observation"],
                             ["action"])
     env.set_seed(0)
     rollout = env.rollout(500, pump)
     assert rollout["next", "terminated"][-1].item()  # pumping reaches the goal
-    returns, lengths = evaluate_episodes(env, pump, episodes=1, max_steps=500, seed=0)
-    assert lengths.tolist() == [rollout.shape[0]]
-    assert torch.equal(returns[0], rollout["next", "reward"].sum())
+    rewards = rollout["next", "reward"].reshape(-1).double()  # [T]
+    episodes = evaluate_episodes(env, pump, episodes=1, max_steps=500, seed=0, gamma=0.99)
+    assert episodes.lengths.tolist() == [rollout.shape[0]]
+    assert torch.equal(episodes.returns[0], rollout["next", "reward"].sum())
+    assert episodes.discounted_returns[0].item() == pytest.approx(
+        (rewards * 0.99 ** torch.arange(len(rewards), dtype=torch.float64)).sum().item())
+    undiscounted = evaluate_episodes(env, pump, episodes=1, max_steps=500, seed=0)
+    assert undiscounted.discounted_returns[0].item() == pytest.approx(rewards.sum().item())
 
 
 def test_epsilon_greedy_policy_is_evaluated_greedily():

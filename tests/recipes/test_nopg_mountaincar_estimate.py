@@ -41,7 +41,9 @@ def test_table_scores_every_policy_at_every_setting_against_nopgs_own_run(tmp_pa
     assert table.return_estimate.map(math.isfinite).all()
     nopg = table[table.policy == "nopg"]
     assert (nopg.estimate_minus_nopg == 0).all() and not nopg.rated_above_nopg.any()
-    assert not nopg.better_in_env.any()
+    assert not nopg.better_in_env.any() and not nopg.better_discounted_in_env.any()
+    reference = nopg.env_discounted_return.iloc[0]
+    assert (table.better_discounted_in_env == (table.env_discounted_return > reference)).all()
     # the environment returns come from the NOPG run's own evaluation episodes
     run_metrics = pd.read_csv(tmp_path / "run" / "nopg" / "metrics.csv")
     assert nopg.env_return.iloc[0] == pytest.approx(run_metrics["eval/return_mean"].iloc[-1])
