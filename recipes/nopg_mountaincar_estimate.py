@@ -29,10 +29,9 @@ Outputs: ``metrics.csv`` (one row: ``eval/<policy>/return_mean`` and
 ``estimate/<policy>/state<h>_action<h>``), ``estimates.csv`` (one row per policy and
 setting, with ``better_in_env`` and ``rated_above_nopg``: does it beat NOPG's policy in the
 environment, and in NOPG's estimate; ``better_discounted_in_env``: is its discounted
-return higher; and the step counts above) and ``estimates.png`` (each
-setting's estimate minus its estimate of NOPG's policy, against the return in the
-environment). The run takes minutes and writes no checkpoint of its own: ``--resume`` is
-refused.
+return higher; and the step counts above) and ``estimates.png`` (each setting's estimate
+minus its estimate of NOPG's policy, against the return in the environment). The run takes
+minutes and writes no checkpoint of its own: ``--resume`` is refused.
 """
 
 from __future__ import annotations
@@ -172,18 +171,17 @@ def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
     for name, policy in policies.items():
         episodes = evaluate_episodes(eval_env, policy, episodes=config.eval_episodes,
                                      max_steps=MAX_STEPS, seed=base.seed, gamma=base.gamma)
+        env_return = episodes.returns.mean().item()
+        in_env = dict(env_discounted_return=episodes.discounted_returns.mean().item(),
+                      env_steps=episodes.lengths.double().mean().item(),
+                      env_discounted_steps=discounted_steps(episodes.lengths, base.gamma))
         for state_factor, action_factor in itertools.product(config.state_factors,
                                                              config.action_factors):
             return_estimate, model_steps = estimate(base, policy, data, state_factor,
                                                     action_factor)
-            rows.append(dict(policy=name, env_return=episodes.returns.mean().item(),
-                             state_factor=state_factor, action_factor=action_factor,
-                             return_estimate=return_estimate,
-                             env_discounted_return=episodes.discounted_returns.mean().item(),
-                             env_steps=episodes.lengths.double().mean().item(),
-                             env_discounted_steps=discounted_steps(episodes.lengths,
-                                                                   base.gamma),
-                             model_discounted_steps=model_steps,
+            rows.append(dict(policy=name, env_return=env_return, state_factor=state_factor,
+                             action_factor=action_factor, return_estimate=return_estimate,
+                             **in_env, model_discounted_steps=model_steps,
                              model_equivalent_steps=equivalent_steps(model_steps, base.gamma)))
     table = pd.DataFrame(rows)
     setting = ["state_factor", "action_factor"]
