@@ -16,6 +16,14 @@ has those values, at ``STEP``, read in ``METRIC`` instead of the figure's metric
         --curve "TD3 (online)=runs/online:algo=td3" --out results/cartpole_sizes
 
 writes ``OUT.csv`` (one row per method and value) and ``OUT.png``.
+
+A figure can be redrawn from what earlier runs left in ``results/`` when their run folders are
+gone: ``--table OUT.csv`` takes the rows of an earlier summary as they are, and a curve whose
+``DIR`` ends in ``.csv`` is a glob of metrics files, one per seed (no config filter)::
+
+    python -m pipeline.compare --field dataset_size --table results/cartpole_sizes.csv \
+        --curve "TD3 (online)=results/online_cartpole_td3_seed*_metrics.csv" \
+        --out results/cartpole_sizes
 """
 
 from __future__ import annotations
@@ -127,12 +135,48 @@ def summarise(sources: Sequence[Source], field_name: str, metric: str) -> pd.Dat
     return pd.DataFrame(rows, columns=TABLE_COLUMNS)
 
 
+def read_table(path: Path) -> pd.DataFrame:
+    """The rows of an earlier summary (``OUT.csv`` of this tool).
+
+    Raises:
+        FileNotFoundError: if there is no such file.
+        KeyError: if it lacks a column of :data:`TABLE_COLUMNS`.
+    """
+    if not path.is_file():
+        raise FileNotFoundError(f"no summary table {path}")
+    table = pd.read_csv(path, dtype={"seeds": str, "values": str})
+    missing = [column for column in TABLE_COLUMNS if column not in table]
+    if missing:
+        raise KeyError(f"{path} is not a summary of pipeline.compare: it lacks the columns "
+                       f"{missing}")
+    return table[TABLE_COLUMNS]
+
+
+def metrics_of(source: Source) -> list[pd.DataFrame]:
+    """Each run's metrics: the runs under a sweep folder, or the files matched by a ``DIR``
+    that ends in ``.csv`` (a glob, relative to the working directory).
+
+    Raises:
+        ValueError: for a config filter on metrics files (they carry no config).
+        FileNotFoundError: if nothing matches.
+    """
+    if source.directory.suffix != ".csv":
+        return [metrics for _, metrics in runs_of(source)]
+    if source.where:
+        raise ValueError(f"{source.label}: metrics files carry no config to filter by "
+                         f"{source.where}")
+    paths = sorted(Path().glob(str(source.directory)))
+    if not paths:
+        raise FileNotFoundError(f"no metrics file matches {source.directory}")
+    return [read_metrics(path) for path in paths]
+
+
 def curves(sources: Sequence[Source], metric: str) -> dict[str, pd.DataFrame]:
     """Per label: the median and quartiles of ``metric`` over seeds at each step."""
     result = {}
     for source in sources:
         series = [metrics.set_index(STEP)[source.metric or metric]
-                  for _, metrics in runs_of(source)]
+                  for metrics in metrics_of(source)]
         frame = pd.concat(series, axis=1)
         result[source.label] = pd.DataFrame({"median": frame.median(axis=1),
                                              "q25": frame.quantile(0.25, axis=1),
@@ -154,9 +198,10 @@ def plot(table: pd.DataFrame, online: dict[str, pd.DataFrame], out_png: Path, *,
                     marker="o", capsize=3, label=f"{label} (n = {int(part['n'].min())}-"
                                                  f"{int(part['n'].max())} seeds)")
     for label, curve in online.items():
-        ax.plot(curve.index, curve["median"], linestyle="--",
-                label=f"{label} vs environment steps ({int(curve['n'].max())} seeds)")
-        ax.fill_between(curve.index, curve["q25"], curve["q75"], alpha=0.15)
+        (line,) = ax.plot(curve.index, curve["median"], linestyle="--",
+                          label=f"{label} vs environment steps ({int(curve['n'].max())} seeds)")
+        ax.fill_between(curve.index, curve["q25"], curve["q75"], color=line.get_color(),
+                        alpha=0.15)
     for label, value in reference.items():
         ax.axhline(value, color="grey", linestyle=":", linewidth=1)
         ax.annotate(label, (1, value), xycoords=("axes fraction", "data"), ha="right",
@@ -177,17 +222,27 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--field", required=True, help="Config field on the x axis.")
     parser.add_argument("--metric", default="eval/return_mean", help="Metric on the y axis.")
-    parser.add_argument("--method", action="append", default=[], required=True,
+    parser.add_argument("--method", action="append", default=[],
                         help="LABEL=DIR[:KEY=VALUE,...][@STEP][#METRIC] (repeatable).")
+    parser.add_argument("--table", action="append", default=[], type=Path,
+                        help="An earlier OUT.csv whose rows are drawn as they are "
+                             "(repeatable; before the --method rows).")
     parser.add_argument("--curve", action="append", default=[],
-                        help="LABEL=DIR[:KEY=VALUE,...]: an online learner's curve.")
+                        help="LABEL=DIR[:KEY=VALUE,...] or LABEL=GLOB.csv (metrics files, "
+                             "one per seed): an online learner's curve.")
     parser.add_argument("--reference", action="append", default=[],
                         help="LABEL=VALUE: a horizontal reference line.")
     parser.add_argument("--title", default="", help="Figure title.")
     parser.add_argument("--out", required=True, type=Path, help="Writes OUT.csv and OUT.png.")
     args = parser.parse_args(argv)
+    if not args.method and not args.table:
+        parser.error("give at least one --method or --table")
     try:
-        table = summarise([parse_source(s) for s in args.method], args.field, args.metric)
+        tables = [read_table(path) for path in args.table]
+        if args.method:
+            tables.append(summarise([parse_source(s) for s in args.method], args.field,
+                                    args.metric))
+        table = pd.concat(tables, ignore_index=True)
         online = curves([parse_source(s) for s in args.curve], args.metric)
         reference = {label: float(value) for label, _, value in
                      (r.rpartition("=") for r in args.reference)}

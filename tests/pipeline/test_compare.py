@@ -87,3 +87,36 @@ def test_curves_and_the_cli_write_the_table_and_the_figure(sweep, tmp_path):
     with pytest.raises(SystemExit):
         compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=z",
                       "--out", str(out)])
+
+
+def test_a_figure_is_redrawn_from_an_earlier_table_and_metrics_files(sweep, tmp_path,
+                                                                     monkeypatch):
+    first = tmp_path / "first"
+    compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=a", "--out",
+                  str(first)])
+    online = tmp_path / "online"
+    online.mkdir()
+    for seed, values in enumerate([[1.0, 4.0], [2.0, 6.0], [3.0, 11.0]]):
+        pd.DataFrame({"step": [5, 10], "eval/return_mean": values}).to_csv(
+            online / f"td3_seed{seed}_metrics.csv", index=False)
+    monkeypatch.chdir(tmp_path)  # a metrics glob is relative to the working directory
+    curve = compare.curves([parse_source("TD3=online/td3_seed*_metrics.csv")],
+                           "eval/return_mean")["TD3"]
+    assert list(curve["median"]) == [2.0, 6.0] and list(curve["n"]) == [3, 3]
+    assert list(curve["q25"]) == [1.5, 5.0]
+    redrawn = tmp_path / "redrawn"
+    table = compare.main(["--field", "dataset_size", "--table", f"{first}.csv",
+                          "--method", f"B={sweep}:algo=b",
+                          "--curve", "TD3=online/td3_seed*_metrics.csv", "--out", str(redrawn)])
+    assert list(table["method"]) == ["A", "A", "B", "B"]
+    assert list(table["median"]) == [11.0, 101.0, 111.0, 201.0]  # size / 10 + 100 algo + 1
+    assert (pd.read_csv(f"{redrawn}.csv").iloc[:2].to_csv()
+            == pd.read_csv(f"{first}.csv").to_csv())  # the earlier rows as they were
+    with pytest.raises(ValueError, match="carry no config"):
+        compare.curves([parse_source("TD3=online/td3_seed*_metrics.csv:algo=td3")], "x")
+    with pytest.raises(FileNotFoundError, match="no metrics file"):
+        compare.curves([parse_source("TD3=online/sac_*.csv")], "eval/return_mean")
+    pd.DataFrame({"method": ["A"]}).to_csv(tmp_path / "bad.csv", index=False)
+    for argv in (["--table", str(tmp_path / "bad.csv")], ["--table", "missing.csv"], []):
+        with pytest.raises(SystemExit):
+            compare.main(["--field", "dataset_size", *argv, "--out", str(redrawn)])
