@@ -29,6 +29,7 @@ gone: ``--table OUT.csv`` takes the rows of an earlier summary as they are, and 
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import re
 from collections.abc import Sequence
@@ -154,7 +155,7 @@ def read_table(path: Path) -> pd.DataFrame:
 
 def metrics_of(source: Source) -> list[pd.DataFrame]:
     """Each run's metrics: the runs under a sweep folder, or the files matched by a ``DIR``
-    that ends in ``.csv`` (a glob, relative to the working directory).
+    that ends in ``.csv`` (a glob: absolute, or relative to the working directory).
 
     Raises:
         ValueError: for a config filter on metrics files (they carry no config).
@@ -165,7 +166,7 @@ def metrics_of(source: Source) -> list[pd.DataFrame]:
     if source.where:
         raise ValueError(f"{source.label}: metrics files carry no config to filter by "
                          f"{source.where}")
-    paths = sorted(Path().glob(str(source.directory)))
+    paths = sorted(Path(name) for name in glob.glob(str(source.directory)))
     if not paths:
         raise FileNotFoundError(f"no metrics file matches {source.directory}")
     return [read_metrics(path) for path in paths]

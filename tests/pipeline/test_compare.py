@@ -104,6 +104,9 @@ def test_a_figure_is_redrawn_from_an_earlier_table_and_metrics_files(sweep, tmp_
                            "eval/return_mean")["TD3"]
     assert list(curve["median"]) == [2.0, 6.0] and list(curve["n"]) == [3, 3]
     assert list(curve["q25"]) == [1.5, 5.0]
+    absolute = compare.curves([parse_source(f"TD3={online}/td3_seed*_metrics.csv")],
+                              "eval/return_mean")["TD3"]
+    pd.testing.assert_frame_equal(absolute, curve)
     redrawn = tmp_path / "redrawn"
     table = compare.main(["--field", "dataset_size", "--table", f"{first}.csv",
                           "--method", f"B={sweep}:algo=b",
