@@ -82,7 +82,9 @@ class EnsembleDQNConfig(RecipeConfig):
     eps_init: float = param(1.0, "DQN: initial epsilon.")
     eps_end: float = param(0.05, "DQN: final epsilon.")
     eps_decay_frames: int = param(50_000, "DQN: decisions over which epsilon decays.")
-    max_grad_norm: float = param(10.0, "Gradient-norm clipping threshold.")
+    max_grad_norm: float | None = param(10.0, "Clip the gradient norm of all heads together "
+                                              "at this value (None: no clipping, as in "
+                                              "Table D.4, which lists none).")
     eval_every: int = param(2_500, "Decisions between evaluations (Table D.4: 3000, which "
                                    "does not divide its 250k steps).")
     eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
@@ -98,7 +100,9 @@ class EnsembleDQNConfig(RecipeConfig):
                 f"num_heads must be >= 2 for odqn (Q_E and an ordinary head), got "
                 f"{self.num_heads}")
         require(self.init_random_frames >= 0, "init_random_frames must be >= 0")
-        require(self.lr > 0 and self.max_grad_norm > 0, "lr and max_grad_norm must be > 0")
+        require(self.lr > 0, f"lr must be > 0, got {self.lr}")
+        require(self.max_grad_norm is None or self.max_grad_norm > 0,
+                f"max_grad_norm must be None or > 0, got {self.max_grad_norm}")
         require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
         require(0 < self.mask_probability <= 1,
                 f"mask_probability must be in (0, 1], got {self.mask_probability}")
@@ -170,7 +174,8 @@ def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
         total = sum(value for key, value in out_td.items() if key.startswith("loss"))
         optimizer.zero_grad()
         total.backward()
-        torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
+        if config.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
         optimizer.step()
         if number % config.target_update_interval == 0:
             target_updater.step()

@@ -8,7 +8,9 @@ Table D.4: 10 heads of one hidden layer of 100 ReLU units, squared-error loss, A
 batch 32, replay memory 5000, target network copied every 600 updates, bootstrap masks
 p = 0.5, no epsilon for the ensembles, 250k steps (evaluated every 2500, as Table D.4's 3000
 does not divide them); ODQN with chi = 0.25, iota_max = 1 and eta starting at 1 (the thesis
-gives no initial value). One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
+gives no initial value). Not in Table D.4: the gradient norm of all heads together is clipped
+at 10 (``--max-grad-norm None`` turns it off); with these settings it binds on most updates
+after the first 20k updates. One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
 seeds with::
 
     python -m pipeline.sweep recipes.odqn_acrobot --seeds 0 1 2 --vary algo=dqn,bdqn,odqn \\

@@ -58,8 +58,17 @@ def test_sparse_cartpole_smoke_runs_every_algorithm(tmp_path):
         assert ((0 <= metrics["eval/return_mean"]) & (metrics["eval/return_mean"] <= 1000)).all()
 
 
+def test_no_gradient_clipping_is_a_threshold_above_every_norm(tmp_path):
+    unclipped = run(odqn_acrobot, tmp_path / "none", "--max-grad-norm", "None")
+    huge = run(odqn_acrobot, tmp_path / "huge", "--max-grad-norm", "1e12")
+    tight = run(odqn_acrobot, tmp_path / "tight", "--max-grad-norm", "1e-3")
+    assert_same_metrics(unclipped, huge)
+    assert not without_wall_clock(unclipped).equals(without_wall_clock(tight))
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--algo", "odqn", "--num-heads", "1"], "num_heads must be >= 2 for odqn"),
+    (["--max-grad-norm", "0"], "max_grad_norm must be None or > 0, got 0.0"),
     (["--mask-probability", "0"], "mask_probability must be in (0, 1]"),
     (["--eval-every", "305"], "eval_every (305) must be a multiple of frames_per_batch (10)"),
     (["--algo", "sac"], "invalid choice: 'sac'"),
