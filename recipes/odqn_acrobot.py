@@ -10,7 +10,7 @@ p = 0.5, no epsilon for the ensembles, 250k steps (evaluated every 2500, as Tabl
 does not divide them); ODQN with chi = 0.25, iota_max = 1 and eta starting at 1 (the thesis
 gives no initial value). Not in Table D.4: the gradient norm of all heads together is clipped
 at 10 (``--max-grad-norm None`` turns it off); with these settings it binds on most updates
-after the first 20k updates. One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
+after the first 20k of them. One algorithm per run (``--algo dqn|bdqn|odqn``); compare over
 seeds with::
 
     python -m pipeline.sweep recipes.odqn_acrobot --seeds 0 1 2 --vary algo=dqn,bdqn,odqn \\
