@@ -26,8 +26,10 @@ or ``act`` takes one transition or state per run (tensors of shape ``[R]``).
 Behaviour is epsilon-greedy (``epsilon = 0.01``), step size ``alpha = 0.15`` (Table D.1);
 ties between actions are broken uniformly at random. ``greedy_action`` (evaluation) takes
 the majority vote of the ordinary heads (plain argmax for ``M = 1``). A ``terminated``
-transition's target does not bootstrap. All randomness comes from the agent's
-``torch.Generator``, so a seed fixes every run.
+transition's target does not bootstrap. All randomness comes from the agent's two
+``torch.Generator``: ``generator`` for learning and acting, ``eval_generator`` for the ties of
+``greedy_action``, so a seed fixes every run and evaluating, however often, never changes
+what the agent learns.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ __all__ = [
 ]
 
 INIT_STD = 2.0  # N(0, 2^2) initial tables (Table D.1)
+EVAL_GENERATOR_OFFSET = 1_000_003  # the evaluation ties' seed, from the agent's seed
 
 
 class TabularAgent(ABC):
@@ -58,13 +61,16 @@ class TabularAgent(ABC):
 
     Subclasses define :meth:`targets` (one target per table) and :meth:`behaviour_values`.
     The tables from ``first_head`` on are the ordinary heads: one of them, drawn at the start
-    of each episode (``head [R]``), acts, and all of them vote in :meth:`greedy_action`.
+    of each episode (``head [R]``), acts, and all of them vote in :meth:`greedy_action`, whose
+    ties ``eval_generator`` draws (by default a generator seeded with
+    ``generator.initial_seed() + EVAL_GENERATOR_OFFSET``).
     """
 
     first_head: int = 0
 
     def __init__(self, tables: Tensor, *, lr: float = 0.15, gamma: float = 0.99,
-                 epsilon: float = 0.01, generator: torch.Generator) -> None:
+                 epsilon: float = 0.01, generator: torch.Generator,
+                 eval_generator: torch.Generator | None = None) -> None:
         if tables.dim() != 4:
             raise ValueError(f"tables must be [runs, tables, states, actions], got "
                              f"{tuple(tables.shape)}")
@@ -77,6 +83,9 @@ class TabularAgent(ABC):
         self.tables = tables.to(torch.float64)  # [R, M, S, A]
         self.lr, self.gamma, self.epsilon = lr, gamma, epsilon
         self.generator = generator
+        self.eval_generator = (eval_generator if eval_generator is not None else
+                               torch.Generator().manual_seed(generator.initial_seed()
+                                                             + EVAL_GENERATOR_OFFSET))
         self._runs = torch.arange(self.num_runs)
         if self.tables.shape[1] <= self.first_head:
             raise ValueError(f"{type(self).__name__} needs more than {self.first_head} tables, "
@@ -115,9 +124,10 @@ class TabularAgent(ABC):
         return torch.where(explore, uniform, greedy)
 
     def greedy_action(self, state: Tensor) -> Tensor:
-        """The evaluation policy's actions ``[R]``: majority vote of the voting tables."""
+        """The evaluation policy's actions ``[R]``: majority vote of the voting tables, ties
+        drawn from ``eval_generator`` (the learning draws are left alone)."""
         q = self.tables[self._runs, self.first_head:, state]  # [R, M', A]
-        return majority_vote(q, self.generator)
+        return majority_vote(q, self.eval_generator)
 
     def update(self, state: Tensor, action: Tensor, reward: Tensor, next_state: Tensor,
                terminated: Tensor) -> None:

@@ -12,15 +12,21 @@ Outputs in ``--out``:
 
 - ``metrics.csv``: per evaluation step and algorithm, ``eval/<algo>/return_mean`` (over runs
   and episodes), ``train/<algo>/return_mean`` (the behaviour policy's episodes that ended in
-  the interval) and ``train/<algo>/found_max`` (fraction of runs that have observed the
-  task's largest reward);
+  the interval), ``train/<algo>/found_max`` (fraction of runs that have observed the
+  task's largest reward) and two measures of how the behaviour explores:
+  ``train/<algo>/states_tried`` (states in which a run has taken an action, mean over runs;
+  on the chain about the index k of the furthest state s_k reached) and
+  ``train/<algo>/untried_pick_rate`` (of the steps in the interval taken in a state with an
+  action the run has never taken there, the fraction that took one: 1/2 for a uniformly
+  random choice between two actions of which one is untried);
 - ``first_max_reward.csv``: per algorithm and run, the step at which the largest reward (chain
   1, taxi 15, frozen lake 1) was first observed, empty where it never was;
 - ``eval_returns.csv``: every run's greedy return at every evaluation;
 - ``learning_curves.png`` (greedy return, mean over runs with 95% t-interval),
   ``training_return.png`` (the behaviour policy's episodes) and ``first_max_reward.png`` (box
   plot of the steps before the largest reward is first observed, runs that never saw it
-  counted in the labels), as the two rows of figure 7.3.
+  counted in the labels), as the two rows of figure 7.3; ``states_tried.png`` (the states
+  each algorithm has acted in, against steps).
 
 The greedy policy is frozen during an evaluation: where its tables still hold their initial
 values (OIQL's ``R_max``, the others' random draws) it can repeat an untried move forever, so
@@ -144,12 +150,16 @@ class Learner:
         self.episode_return = torch.zeros(runs, dtype=torch.float64)  # [R] running
         self.finished: list[Tensor] = []  # returns of episodes ended since the last row
         self.first_max = torch.full((runs,), -1, dtype=torch.long)  # [R] step, -1: not yet
+        self.tried = torch.zeros(runs, env.num_states, env.num_actions, dtype=torch.bool)
+        self.untried_steps = 0  # steps since the last row in a state with an untried action
+        self.untried_picks = 0  # of those, the steps that took an untried action
 
     def step(self, number: int) -> None:
         """Act, step every copy, learn from the transitions; ``number`` counts from 1."""
         state = self.td["observation"]  # [R]
         self.td["action"] = self.agent.act(state)
         stepped, self.td = self.env.step_and_maybe_reset(self.td)
+        self._count_tried(state, stepped["action"])
         after = stepped["next"]
         reward = after["reward"].squeeze(-1).to(torch.float64)  # [R]
         done = after["done"].squeeze(-1)  # [R]
@@ -162,6 +172,24 @@ class Learner:
         if done.any():
             self.finished.append(self.episode_return[done].clone())
             self.episode_return = self.episode_return.masked_fill(done, 0.0)
+
+    def _count_tried(self, state: Tensor, action: Tensor) -> None:
+        runs = torch.arange(self.agent.num_runs)
+        tried_here = self.tried[runs, state]  # [R, A]
+        has_untried = ~tried_here.all(-1)  # [R]
+        picked_untried = ~tried_here[runs, action]  # [R]
+        self.untried_steps += int(has_untried.sum())
+        self.untried_picks += int(picked_untried.sum())
+        self.tried[runs, state, action] = True
+
+    def take_exploration(self) -> dict[str, float]:
+        """``states_tried`` (mean over runs) and ``untried_pick_rate`` since the last call
+        (NaN where no step was in a state with an untried action)."""
+        rate = (self.untried_picks / self.untried_steps if self.untried_steps
+                else float("nan"))
+        self.untried_steps = self.untried_picks = 0
+        states = self.tried.any(-1).sum(-1).double().mean().item()
+        return {"states_tried": states, "untried_pick_rate": rate}
 
     def take_finished(self) -> float:
         """Mean return of the behaviour episodes ended since the last call (NaN if none)."""
@@ -219,6 +247,8 @@ def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
                 row[f"eval/{algo}/return_mean"] = returns.mean().item()
                 row[f"train/{algo}/return_mean"] = learner.take_finished()
                 row[f"train/{algo}/found_max"] = (learner.first_max >= 0).double().mean().item()
+                for name, value in learner.take_exploration().items():
+                    row[f"train/{algo}/{name}"] = value
             row["time/elapsed_s"] = time.perf_counter() - start
             logger.log(number, row)
         bar.close()
@@ -236,14 +266,16 @@ def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
         labels=[LABELS[algo] for algo in config.algos],
         title=f"Greedy return on {title}, mean of {config.seeds} runs")
     metrics = pd.read_csv(out / METRICS_FILE)
-    plot_learning_curves(
-        [[pd.DataFrame({"step": metrics["step"],
-                        "return": metrics[f"train/{algo}/return_mean"]})]
-         for algo in config.algos],
-        "return", out_png=out / "training_return.png",
-        labels=[LABELS[algo] for algo in config.algos],
-        title=f"Behaviour-policy return on {title}, mean over the episodes of {config.seeds} "
-              "runs")
+    for column, label, png, plot_title in (
+            ("return_mean", "return", "training_return.png",
+             f"Behaviour-policy return on {title}, mean over the episodes of {config.seeds} runs"),
+            ("states_tried", "states", "states_tried.png",
+             f"States acted in on {title}, mean of {config.seeds} runs")):
+        plot_learning_curves(
+            [[metrics[["step", f"train/{algo}/{column}"]].set_axis(["step", label], axis=1)]
+             for algo in config.algos],
+            label, out_png=out / png, labels=[LABELS[algo] for algo in config.algos],
+            title=plot_title)
     plot_first_max(first_max, config, out / "first_max_reward.png", title)
     return metrics
 

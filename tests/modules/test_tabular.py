@@ -150,6 +150,20 @@ def test_majority_vote_of_the_ordinary_heads() -> None:
     assert agent.greedy_action(torch.tensor([0])).tolist() == [1]
 
 
+def test_greedy_evaluation_leaves_the_learning_draws_alone() -> None:
+    # every entry tied: each greedy action is a draw, from eval_generator only
+    agent = bootstrapped_q_learning(3, 4, num_tables=3, runs=8, seed=0)
+    agent.tables.zero_()
+    learning_state = agent.generator.get_state()
+    actions = [agent.greedy_action(torch.zeros(8, dtype=torch.long)) for _ in range(20)]
+    assert torch.equal(agent.generator.get_state(), learning_state)
+    assert len({tuple(a.tolist()) for a in actions}) > 1  # the ties were drawn at random
+    twin = bootstrapped_q_learning(3, 4, num_tables=3, runs=8, seed=0)
+    twin.tables.zero_()
+    assert all(torch.equal(twin.greedy_action(torch.zeros(8, dtype=torch.long)), a)
+               for a in actions)
+
+
 def test_errors_name_the_problem() -> None:
     with pytest.raises(ValueError, match="tables must be"):
         QLearning(torch.zeros(2, 3), generator=torch.Generator())

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pandas as pd
 import pytest
 import torch
@@ -30,12 +32,32 @@ def test_greedy_evaluation_of_a_known_policy() -> None:
     torch.testing.assert_close(returns, torch.tensor([12.0, 14 / 1000], dtype=torch.float64))
 
 
+def test_exploration_counts_of_known_policies() -> None:
+    # 5-chain from s2, one episode of 14 steps. Run 0 always moves right: 4 untried moves
+    # (s2..s5), then 10 steps in s5 whose left is untried: rate 4 / 14, 4 states acted in.
+    # Run 1 always moves left: 2 untried moves (s2, s1), then 12 steps in s1 whose right is
+    # untried: 2 / 14, 2 states. Together: 6 / 28 and 3 states on average.
+    env = chain_env(5, batch_size=2, seed=0)
+    agent = q_learning(5, 2, runs=2, seed=0, epsilon=0.0)
+    agent.tables.zero_()
+    agent.tables[0, 0, :, RIGHT] = 100.0
+    agent.tables[1, 0, :, 1 - RIGHT] = 100.0
+    learner = oql_tabular.Learner(agent, env, max_reward=1.0)
+    for number in range(1, 15):
+        learner.step(number)
+    assert learner.take_exploration() == pytest.approx(
+        {"states_tried": 3.0, "untried_pick_rate": 6 / 28})
+    again = learner.take_exploration()
+    assert again["states_tried"] == 3.0 and math.isnan(again["untried_pick_rate"])
+
+
 def test_outputs_and_their_shapes(tmp_path) -> None:
     metrics = run_recipe(tmp_path, "--preset", "smoke")
     assert metrics["step"].tolist() == [200, 400]
     for algo in oql_tabular.ALGOS:
         for column in (f"eval/{algo}/return_mean", f"train/{algo}/return_mean",
-                       f"train/{algo}/found_max"):
+                       f"train/{algo}/found_max", f"train/{algo}/states_tried",
+                       f"train/{algo}/untried_pick_rate"):
             assert metrics[column].notna().all()
     returns = pd.read_csv(tmp_path / "eval_returns.csv")
     assert len(returns) == 4 * 2 * 4  # algos x evaluations x runs
@@ -48,6 +70,7 @@ def test_outputs_and_their_shapes(tmp_path) -> None:
     assert (tmp_path / "learning_curves.png").is_file()
     assert (tmp_path / "first_max_reward.png").is_file()
     assert (tmp_path / "training_return.png").is_file()
+    assert (tmp_path / "states_tried.png").is_file()
 
 
 def test_same_seed_same_metrics(tmp_path) -> None:
@@ -55,6 +78,20 @@ def test_same_seed_same_metrics(tmp_path) -> None:
     second = run_recipe(tmp_path / "b", "--preset", "smoke", "--env", "taxi", "--steps", "400")
     columns = [c for c in first.columns if not c.startswith("time/")]
     pd.testing.assert_frame_equal(first[columns], second[columns])
+
+
+def test_evaluating_more_often_does_not_change_the_learning(tmp_path) -> None:
+    # training quantities that accumulate over the run, read at the step both runs log
+    often = run_recipe(tmp_path / "a", "--preset", "smoke", "--env", "taxi", "--steps", "400",
+                       "--eval-every", "100")
+    rarely = run_recipe(tmp_path / "b", "--preset", "smoke", "--env", "taxi", "--steps", "400",
+                        "--eval-every", "400")
+    columns = [c for c in often.columns
+               if c.endswith("/found_max") or c.endswith("/states_tried")]
+    pd.testing.assert_frame_equal(often[often.step == 400][columns].reset_index(drop=True),
+                                  rarely[columns])
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "a" / "first_max_reward.csv"),
+                                  pd.read_csv(tmp_path / "b" / "first_max_reward.csv"))
 
 
 def test_oql_finds_the_far_reward_of_a_short_chain(tmp_path) -> None:
