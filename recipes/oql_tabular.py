@@ -150,6 +150,7 @@ class Learner:
         self.episode_return = torch.zeros(runs, dtype=torch.float64)  # [R] running
         self.finished: list[Tensor] = []  # returns of episodes ended since the last row
         self.first_max = torch.full((runs,), -1, dtype=torch.long)  # [R] step, -1: not yet
+        self.runs = torch.arange(runs)  # [R]
         self.tried = torch.zeros(runs, env.num_states, env.num_actions, dtype=torch.bool)
         self.untried_steps = 0  # steps since the last row in a state with an untried action
         self.untried_picks = 0  # of those, the steps that took an untried action
@@ -174,13 +175,12 @@ class Learner:
             self.episode_return = self.episode_return.masked_fill(done, 0.0)
 
     def _count_tried(self, state: Tensor, action: Tensor) -> None:
-        runs = torch.arange(self.agent.num_runs)
-        tried_here = self.tried[runs, state]  # [R, A]
+        tried_here = self.tried[self.runs, state]  # [R, A]
         has_untried = ~tried_here.all(-1)  # [R]
-        picked_untried = ~tried_here[runs, action]  # [R]
+        picked_untried = ~tried_here[self.runs, action]  # [R]
         self.untried_steps += int(has_untried.sum())
         self.untried_picks += int(picked_untried.sum())
-        self.tried[runs, state, action] = True
+        self.tried[self.runs, state, action] = True
 
     def take_exploration(self) -> dict[str, float]:
         """``states_tried`` (mean over runs) and ``untried_pick_rate`` since the last call
