@@ -62,15 +62,14 @@ class TabularAgent(ABC):
     Subclasses define :meth:`targets` (one target per table) and :meth:`behaviour_values`.
     The tables from ``first_head`` on are the ordinary heads: one of them, drawn at the start
     of each episode (``head [R]``), acts, and all of them vote in :meth:`greedy_action`, whose
-    ties ``eval_generator`` draws (by default a generator seeded with
-    ``generator.initial_seed() + EVAL_GENERATOR_OFFSET``).
+    ties ``eval_generator`` draws (seeded with ``generator.initial_seed() +
+    EVAL_GENERATOR_OFFSET``).
     """
 
     first_head: int = 0
 
     def __init__(self, tables: Tensor, *, lr: float = 0.15, gamma: float = 0.99,
-                 epsilon: float = 0.01, generator: torch.Generator,
-                 eval_generator: torch.Generator | None = None) -> None:
+                 epsilon: float = 0.01, generator: torch.Generator) -> None:
         if tables.dim() != 4:
             raise ValueError(f"tables must be [runs, tables, states, actions], got "
                              f"{tuple(tables.shape)}")
@@ -83,9 +82,8 @@ class TabularAgent(ABC):
         self.tables = tables.to(torch.float64)  # [R, M, S, A]
         self.lr, self.gamma, self.epsilon = lr, gamma, epsilon
         self.generator = generator
-        self.eval_generator = (eval_generator if eval_generator is not None else
-                               torch.Generator().manual_seed(generator.initial_seed()
-                                                             + EVAL_GENERATOR_OFFSET))
+        self.eval_generator = torch.Generator().manual_seed(generator.initial_seed()
+                                                            + EVAL_GENERATOR_OFFSET)
         self._runs = torch.arange(self.num_runs)
         if self.tables.shape[1] <= self.first_head:
             raise ValueError(f"{type(self).__name__} needs more than {self.first_head} tables, "
