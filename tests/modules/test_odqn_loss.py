@@ -95,6 +95,32 @@ def test_identical_heads_with_zero_q_e_give_dqn_times_the_heads() -> None:
     assert bdqn(data)["loss"].item() == pytest.approx(3 * dqn(data)["loss"].item(), rel=1e-6)
 
 
+def test_ordinary_heads_learn_as_bdqn_whatever_q_e_holds() -> None:
+    # distinct heads and a non-zero Q_E: the ordinary heads' loss and gradients are BDQN's on
+    # those heads alone, so Q_E changes only what the ensemble does, not how it is trained
+    torch.manual_seed(1)
+    table = torch.randn(4, 4, 2)  # [S, M=4, A]: Q_E and 3 ordinary heads
+    data = batch(states=[0, 1, 3, 2, 1], actions=[1, 0, 0, 1, 1],
+                 rewards=[1.0, 0.0, -1.0, 2.0, 0.5], next_states=[1, 3, 3, 0, 2],
+                 terminated=[False, False, True, False, False],
+                 mask=[[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 0.0], [1.0, 1.0, 1.0],
+                       [0.0, 0.0, 1.0]])
+    bdqn = BDQNLoss(ensemble(table[:, 1:]), gamma=GAMMA)
+    bdqn_loss = bdqn(data)["loss"]
+    bdqn_loss.backward()
+    bdqn_grad = bdqn.value_network_params["module", "table"].grad  # [S, 3, A]
+    for q_e_shift in (0.0, 5.0):
+        shifted = table.clone()
+        shifted[:, 0] += q_e_shift
+        odqn = ODQNLoss(ensemble(shifted), gamma=GAMMA, eta=3.0)
+        out = odqn(data)
+        assert out["loss_ordinary"].item() == pytest.approx(bdqn_loss.item(), rel=1e-6)
+        out["loss_ordinary"].backward()
+        grad = odqn.value_network_params["module", "table"].grad  # [S, M, A]
+        torch.testing.assert_close(grad[:, 1:], bdqn_grad)
+        assert grad[:, 0].abs().sum().item() == 0.0
+
+
 def test_a_masked_head_gets_no_gradient_from_the_sample() -> None:
     loss = ODQNLoss(ensemble(TABLE), gamma=GAMMA)
     out = loss(batch(**DATA, mask=[[1.0, 0.0], [1.0, 1.0]]))
