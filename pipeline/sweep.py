@@ -5,10 +5,14 @@ Every run is one subprocess following the recipe CLI convention::
     python -m recipes.NAME --preset PRESET --seed S --out DIR --no-progress [--FIELD-NAME VALUE ...]
 
 which writes ``DIR/metrics.csv`` and ``DIR/config.json``. Run ``s`` of variant ``v`` lives in
-``OUT/v/seed_s`` and its output goes to ``OUT/v/seed_s/log.txt``. Runs are always run
-again: a run directory from an earlier sweep is reused and its files are overwritten.
-:func:`aggregate` summarises every ``OUT/*/seed_*/metrics.csv``, so variants run by an
-earlier sweep into the same ``OUT`` appear in the summary too.
+``OUT/v/seed_s`` and its output goes to ``OUT/v/seed_s/log.txt``. A sweep refuses, before it
+starts anything, run directories that already hold a run (``config.json``, ``metrics.csv`` or
+``checkpoint.pt``), so a repeated command never destroys results; ``existing="resume"``
+(``--resume``) continues the runs that have a checkpoint and starts the others over (a sweep
+stopped half-way, or finished: a finished run resumes to its end at once), and
+``existing="overwrite"`` (``--overwrite``) starts them all over. :func:`aggregate` summarises
+every ``OUT/*/seed_*/metrics.csv``, so variants run by an earlier sweep into the same ``OUT``
+appear in the summary too.
 
 Outputs of :func:`aggregate`, all in ``OUT``:
 
@@ -23,7 +27,7 @@ Outputs of :func:`aggregate`, all in ``OUT``:
 CLI::
 
     python -m pipeline.sweep RECIPE --seeds 0 1 2 --preset smoke --out DIR \\
-        [--workers 2] [--ray ADDRESS] [--vary FIELD=V1,V2,...]...
+        [--workers 2] [--ray ADDRESS] [--vary FIELD=V1,V2,...]... [--resume | --overwrite]
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.logging import STEP, plot_learning_curves, progress, read_metrics, t_interval
+from pipeline.run_dir import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +57,7 @@ SUMMARY_COLUMNS = ["variant", "metric", STEP, "n", "mean", "median", "std", "ci9
                    "ci95_high"]
 _FIELD = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _SEED_DIR = re.compile(r"seed_(-?\d+)")
+EXISTING_RUNS = ("refuse", "resume", "overwrite")  # what a sweep does with earlier runs
 
 
 @dataclass
@@ -132,26 +138,43 @@ def sweep_commands(
     variants: Sequence[Variant],
     out_dir: str | Path,
     preset: str,
+    existing: str = "refuse",
 ) -> list[tuple[Path, list[str]]]:
     """The run directory ``out_dir/VARIANT/seed_S`` and argv of every run, variant by variant.
 
     ``recipe`` is a name under ``recipes`` (``sac``) or a full module path
     (``tests.pipeline.fake_recipe``). ``out_dir`` is made absolute, so the commands work
-    from any working directory.
+    from any working directory. ``existing`` says what to do with run directories that
+    already hold a run (see the module docstring): ``"refuse"`` them, ``"resume"`` them
+    (``--resume`` where there is a checkpoint, ``--overwrite`` elsewhere), ``"overwrite"``
+    them.
 
     Raises:
-        ValueError: no seeds or variants, or a repeated seed or variant name.
+        ValueError: no seeds or variants, a repeated seed or variant name, an unknown
+            ``existing``, or with ``"refuse"`` run directories that already hold a run.
     """
     _check_unique("seeds", list(seeds))
     _check_unique("variant names", [v.name for v in variants])
+    if existing not in EXISTING_RUNS:
+        raise ValueError(f"existing must be one of {EXISTING_RUNS}, got {existing!r}")
     out_dir = Path(out_dir).absolute()
-    commands = []
+    commands, held = [], []
     for variant in variants:
         for seed in seeds:
             run_dir = out_dir / variant.name / f"seed_{seed}"
             argv = [sys.executable, "-m", recipe_module(recipe), "--preset", preset]
             argv += ["--seed", str(seed), "--out", str(run_dir), "--no-progress"]
+            if any((run_dir / name).exists() for name in (CONFIG_FILE, METRICS_FILE,
+                                                          CHECKPOINT_FILE)):
+                held.append(run_dir)
+                resumable = existing == "resume" and (run_dir / CHECKPOINT_FILE).is_file()
+                argv.append("--resume" if resumable else "--overwrite")
             commands.append((run_dir, argv + override_args(variant.overrides)))
+    if held and existing == "refuse":
+        shown = ", ".join(str(d) for d in held[:3]) + (", ..." if len(held) > 3 else "")
+        raise ValueError(f"{len(held)} run directories already hold a run ({shown}): pass "
+                         "--resume to continue them (those without a checkpoint start over), "
+                         "--overwrite to start them all over, or another --out")
     return commands
 
 
@@ -165,6 +188,7 @@ def run_sweep(
     workers: int = 2,
     ray_address: str | None = None,
     show_progress: bool = True,
+    existing: str = "refuse",
 ) -> pd.DataFrame:
     """Runs every (variant, seed) of a recipe, then summarises them with :func:`aggregate`.
 
@@ -181,16 +205,18 @@ def run_sweep(
             ``out_dir`` on a shared filesystem. Ray is initialised here unless it already
             is, and shut down at the end if it was initialised here.
         show_progress: show a progress bar over the runs.
+        existing: what to do with runs already in ``out_dir``, as for :func:`sweep_commands`.
 
     Returns:
         The summary table (see :func:`aggregate`).
 
     Raises:
+        ValueError: as :func:`sweep_commands`, before any run starts.
         SweepError: after aggregating the runs that produced metrics, if any run exited
             with a non-zero code; each failure is also logged as it happens.
     """
     variants = list(variants) if variants is not None else [Variant("default")]
-    commands = sweep_commands(recipe, seeds, variants, out_dir, preset)
+    commands = sweep_commands(recipe, seeds, variants, out_dir, preset, existing)
     run = _run_on_ray(commands, ray_address) if ray_address else _run_locally(commands, workers)
     returncodes = {}
     with progress(total=len(commands), enabled=show_progress, desc="sweep") as bar:
@@ -220,13 +246,15 @@ def run_sweep(
 def run_command(run_dir: Path, argv: list[str], threads: int = 1) -> int:
     """Runs one command with its output in ``run_dir/log.txt``; returns its exit code.
 
-    A ``metrics.csv`` left in ``run_dir`` by an earlier sweep is deleted first, so a run
-    that fails before logging cannot pass off old numbers as its own. The run's math
+    Unless the run resumes (``--resume`` in ``argv``), a ``metrics.csv`` left in ``run_dir``
+    by an earlier sweep is deleted first, so a run started over that fails before logging
+    cannot pass off old numbers as its own. The run's math
     libraries get ``threads`` threads (``OMP_NUM_THREADS``, unless the caller's environment
     sets it): parallel runs that each spawn a thread per core slow each other down many times.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "metrics.csv").unlink(missing_ok=True)
+    if "--resume" not in argv:
+        (run_dir / METRICS_FILE).unlink(missing_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads))}
     with open(run_dir / "log.txt", "wb") as log:
         return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
@@ -343,6 +371,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         variants = parse_vary(args.vary)
     except ValueError as error:
         parser.error(str(error))
+    existing = "resume" if args.resume else "overwrite" if args.overwrite else "refuse"
     try:
         run_sweep(
             args.recipe,
@@ -353,7 +382,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             workers=args.workers,
             ray_address=args.ray,
             show_progress=not args.no_progress,
+            existing=existing,
         )
+    except ValueError as error:
+        parser.error(str(error))
     except SweepError as error:
         print(error, file=sys.stderr)
         return 1
@@ -391,6 +423,11 @@ def _parser() -> argparse.ArgumentParser:
         "(variant names like lr=0.001)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    earlier = parser.add_mutually_exclusive_group()
+    earlier.add_argument("--resume", action="store_true", help="continue the runs already in "
+                         "OUT from their checkpoints (runs without one start over)")
+    earlier.add_argument("--overwrite", action="store_true",
+                         help="start the runs already in OUT over (their results are lost)")
     return parser
 
 

@@ -1,8 +1,9 @@
 """A stand-in recipe for the sweep tests, following the recipe CLI convention.
 
 ``python -m tests.pipeline.fake_recipe --preset P --seed S --out DIR [--no-progress]
-[--scale X] [--eval-every K]`` writes ``DIR/config.json`` and ``DIR/metrics.csv`` with
-the metrics of :func:`fake_metrics`, and exits 1 without metrics when ``--scale`` is negative.
+[--scale X] [--resume | --overwrite]`` writes ``DIR/config.json`` (with the flags it got)
+and ``DIR/metrics.csv`` with the metrics of :func:`fake_metrics`, and exits 1 without metrics
+when ``--scale`` is negative.
 """
 
 import argparse
@@ -30,12 +31,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--scale", type=float, default=1.0)
+    parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     if args.scale < 0:
         print(f"--scale must be non-negative, got {args.scale}", file=sys.stderr)
         return 1
     args.out.mkdir(parents=True, exist_ok=True)
-    config = {"preset": args.preset, "seed": args.seed, "scale": args.scale}
+    config = {"preset": args.preset, "seed": args.seed, "scale": args.scale,
+              "resume": args.resume, "overwrite": args.overwrite}
     (args.out / "config.json").write_text(json.dumps(config))
     with CSVLogger(args.out / "metrics.csv") as log:
         for step in STEPS:

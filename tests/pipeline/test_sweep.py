@@ -119,7 +119,8 @@ def test_run_sweep_two_variants_three_seeds(tmp_path, recipe_importable):
         for seed in seeds:
             run_dir = tmp_path / name / f"seed_{seed}"
             config = json.loads((run_dir / "config.json").read_text())
-            assert config == {"preset": "smoke", "seed": seed, "scale": scale}
+            assert config == {"preset": "smoke", "seed": seed, "scale": scale,
+                              "resume": False, "overwrite": False}
             assert (run_dir / "log.txt").exists()
             assert pd.read_csv(run_dir / "metrics.csv")["step"].tolist() == list(STEPS)
 
@@ -170,16 +171,52 @@ def test_failed_runs_are_reported_and_raise_after_the_others_finish(
     pd.testing.assert_frame_equal(error.summary, summary)
 
 
-def test_a_stale_metrics_file_is_removed_before_a_run(tmp_path, recipe_importable):
+def test_a_run_started_over_loses_its_stale_metrics_even_if_it_fails(tmp_path, recipe_importable):
     stale = tmp_path / "default" / "seed_0" / "metrics.csv"
     stale.parent.mkdir(parents=True)
     stale.write_text("step,eval/return_mean\n0,99.0\n")
     with pytest.raises(SweepError):
-        run_sweep(
-            RECIPE, [0], [Variant("default", {"scale": -1})], out_dir=tmp_path, show_progress=False
-        )
+        run_sweep(RECIPE, [0], [Variant("default", {"scale": -1})], out_dir=tmp_path,
+                  show_progress=False, existing="overwrite")
     assert not stale.exists()
     assert not (tmp_path / "summary.csv").exists()
+
+
+def test_a_repeated_sweep_is_refused_before_anything_is_touched(tmp_path, recipe_importable):
+    run_sweep(RECIPE, [0, 1], out_dir=tmp_path, show_progress=False)
+    before = {p: p.read_bytes() for p in tmp_path.glob("default/seed_*/*")}
+    with pytest.raises(ValueError, match=r"2 run directories already hold a run .*seed_0.*"
+                                         r"pass --resume .* --overwrite"):
+        run_sweep(RECIPE, [0, 1], out_dir=tmp_path, show_progress=False)
+    assert {p: p.read_bytes() for p in tmp_path.glob("default/seed_*/*")} == before
+
+
+def test_resume_continues_runs_with_a_checkpoint_and_starts_the_others_over(
+    tmp_path, recipe_importable
+):
+    run_sweep(RECIPE, [0, 1], out_dir=tmp_path, show_progress=False)
+    (tmp_path / "default" / "seed_0" / "checkpoint.pt").write_bytes(b"stands for a checkpoint")
+    commands = sweep_commands(RECIPE, [0, 1, 2], [Variant("default")], tmp_path, "smoke",
+                              "resume")
+    flags = [[a for a in argv if a in ("--resume", "--overwrite")] for _, argv in commands]
+    assert flags == [["--resume"], ["--overwrite"], []]  # seed 2 never ran: a fresh start
+    run_sweep(RECIPE, [0, 1, 2], out_dir=tmp_path, show_progress=False, existing="resume")
+    configs = [json.loads((tmp_path / "default" / f"seed_{s}" / "config.json").read_text())
+               for s in (0, 1, 2)]
+    assert [(c["resume"], c["overwrite"]) for c in configs] == [
+        (True, False), (False, True), (False, False)]
+    summary = pd.read_csv(tmp_path / "summary.csv")
+    assert set(summary["n"]) == {3}
+
+
+def test_overwrite_starts_every_earlier_run_over(tmp_path, recipe_importable):
+    run_sweep(RECIPE, [0], out_dir=tmp_path, show_progress=False)
+    (tmp_path / "default" / "seed_0" / "checkpoint.pt").write_bytes(b"stands for a checkpoint")
+    [(_, argv)] = sweep_commands(RECIPE, [0], [Variant("default")], tmp_path, "smoke",
+                                 "overwrite")
+    assert "--overwrite" in argv and "--resume" not in argv
+    with pytest.raises(ValueError, match="existing must be one of"):
+        sweep_commands(RECIPE, [0], [Variant("default")], tmp_path, "smoke", "keep")
 
 
 def write_csv(path: Path, text: str) -> None:
@@ -294,10 +331,22 @@ def test_cli_runs_the_vary_grid(tmp_path, recipe_importable, capsys):
     assert "summary written to" in capsys.readouterr().out
     for scale in ("0.5", "2"):
         config = json.loads((tmp_path / f"scale={scale}/seed_4/config.json").read_text())
-        assert config == {"preset": "smoke", "seed": 4, "scale": float(scale)}
+        assert config == {"preset": "smoke", "seed": 4, "scale": float(scale), "resume": False,
+                          "overwrite": False}
     assert set(pd.read_csv(tmp_path / "summary.csv")["variant"]) == {"scale=0.5", "scale=2"}
     assert main([*argv, "--vary", "scale=-1", "--no-progress"]) == 1
     assert "scale=-1/seed_4: exit code 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:
+        main([*argv, "--vary", "scale=0.5,2", "--no-progress"])
+    assert exited.value.code == 2
+    assert "2 run directories already hold a run" in capsys.readouterr().err
+    assert main([*argv, "--vary", "scale=0.5,2", "--no-progress", "--overwrite"]) == 0
+    config = json.loads((tmp_path / "scale=2/seed_4/config.json").read_text())
+    assert config["overwrite"] and not config["resume"]
+    with pytest.raises(SystemExit) as exited:
+        main([*argv, "--resume", "--overwrite"])
+    assert exited.value.code == 2
+    assert "not allowed with argument" in capsys.readouterr().err
 
 
 def test_missing_ray_gives_an_install_hint(tmp_path, monkeypatch):
