@@ -9,7 +9,8 @@ offline data" and "n transitions of interaction" line up.
 
 A method is ``LABEL=DIR[:KEY=VALUE,...][@STEP][#METRIC]``: the runs under ``DIR`` whose config
 has those values, at ``STEP``, read in ``METRIC`` instead of the figure's metric (offline DDPG's
-``eval/return_best``, say); the same label given twice pools the runs of both sweeps. CLI::
+``eval/return_best``, say); the same label given twice pools the runs of both sweeps (two
+runs of one label, value and seed are refused). CLI::
 
     python -m pipeline.compare --field dataset_size --metric eval/return_mean \\
         --method "NOPG-D=runs/nopg_sizes" --method "TD3+BC=runs/baselines:algo=td3bc@5000" \\
@@ -116,9 +117,15 @@ def summarise(sources: Sequence[Source], field_name: str, metric: str) -> pd.Dat
     values: dict[tuple[str, float], dict[int, float]] = {}
     for source in sources:
         for config, metrics in runs_of(source):
-            key = (source.label, float(config[field_name]))
-            values.setdefault(key, {})[int(config["seed"])] = value_at(
-                metrics, source.metric or metric, source.step)
+            by_seed = values.setdefault((source.label, float(config[field_name])), {})
+            seed = int(config["seed"])
+            value = value_at(metrics, source.metric or metric, source.step)
+            if seed in by_seed:
+                raise ValueError(f"two runs of {source.label!r} at {field_name}="
+                                 f"{config[field_name]} have seed {seed} (the second under "
+                                 f"{source.directory}): narrow the source with :KEY=VALUE or "
+                                 "give the sweeps different labels")
+            by_seed[seed] = value
     order = {}
     for source in sources:
         order.setdefault(source.label, len(order))

@@ -73,6 +73,16 @@ def test_the_same_label_pools_two_sweeps_and_bad_sources_name_the_problem(sweep,
         summarise([Source("A", sweep)], "dataset_size", "eval/return_max")
 
 
+def test_two_runs_of_one_label_value_and_seed_are_refused(sweep):
+    """Without the algo filter, algorithms a and b both give seed 0 at size 100: pooling them
+    silently would keep one of the two."""
+    with pytest.raises(ValueError, match=r"two runs of 'A' at dataset_size=100 have seed 0"):
+        summarise([Source("A", sweep)], "dataset_size", "eval/return_mean")
+    with pytest.raises(ValueError, match="have seed 0"):
+        summarise([Source("A", sweep, {"algo": "a"}), Source("A", sweep, {"algo": "a"})],
+                  "dataset_size", "eval/return_mean")
+
+
 def test_curves_and_the_cli_write_the_table_and_the_figure(sweep, tmp_path):
     online = compare.curves([Source("online", sweep, {"algo": "b", "dataset_size": "100"})],
                             "eval/return_mean")["online"]
