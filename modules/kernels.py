@@ -32,7 +32,7 @@ MIN_DISTINCT_VALUES = 5
 
 def scaled_sq_distances(x: torch.Tensor, y: torch.Tensor, bandwidth: torch.Tensor) -> torch.Tensor:
     """``sum_k ((x_mk - y_nk) / h_k)^2`` for all pairs: ``x [m, d], y [n, d] -> [m, n]``."""
-    _check_bandwidth(bandwidth, x.shape[-1])
+    check_bandwidth(bandwidth, x.shape[-1])
     x_scaled = x / bandwidth  # [m, d]
     y_scaled = y / bandwidth  # [n, d]
     sq = (
@@ -122,11 +122,12 @@ def _log_normalizer(bandwidth: torch.Tensor) -> torch.Tensor:
     return torch.log(bandwidth).sum() + 0.5 * bandwidth.shape[-1] * math.log(2 * math.pi)
 
 
-def _check_bandwidth(bandwidth: torch.Tensor, dim: int) -> None:
+def check_bandwidth(bandwidth: torch.Tensor, dim: int, name: str = "bandwidth") -> None:
+    """Raises ValueError unless ``bandwidth`` is ``[dim]`` positive finite numbers."""
     if bandwidth.shape != (dim,):
-        raise ValueError(f"bandwidth must have shape [{dim}], got {tuple(bandwidth.shape)}")
+        raise ValueError(f"{name} must have shape [{dim}], got {tuple(bandwidth.shape)}")
     if not bool((bandwidth > 0).all()) or not bool(bandwidth.isfinite().all()):
-        raise ValueError(f"bandwidths must be positive and finite, got {bandwidth.tolist()}")
+        raise ValueError(f"{name} must be positive and finite, got {bandwidth.tolist()}")
 
 
 def _check_samples(x: torch.Tensor) -> tuple[int, int]:

@@ -35,7 +35,8 @@ Backends:
   solver tolerance are dropped, both systems are reduced exactly to the samples that still
   carry weight (the action kernel leaves few), and solved by BiCGSTAB with CSR products,
   warm-started from the previous update's solution (scaled to be no worse than zero).
-  ``O(n k)`` memory.
+  ``O(n k)`` memory. The warm start is part of the loss's ``state_dict`` (extra state), so a
+  run resumed from a checkpoint of the loss solves exactly as an uninterrupted one.
 
 Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 ``("next", "observation")``, ``("next", "reward")`` ``[n, 1]``, ``("next", "terminated")``
@@ -58,7 +59,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
-from modules.kernels import cross_validated_bandwidth, scaled_sq_distances
+from modules.kernels import check_bandwidth, cross_validated_bandwidth, scaled_sq_distances
 from modules.linear_solvers import bicgstab
 
 
@@ -77,7 +78,8 @@ def select_bandwidths(observation: torch.Tensor, action: torch.Tensor,
                       action_factor: float | Sequence[float] = 1.0,
                       next_state_factor: float | Sequence[float] = 1.0) -> Bandwidths:
     """Cross-validated bandwidths per dimension times a factor per space or per dimension
-    (appendix B.3.2)."""
+    (appendix B.3.2). The cross-validation subsample is drawn with a fixed seed, so the same
+    data always get the same bandwidths."""
     generator = torch.Generator().manual_seed(0)
 
     def chosen(samples: torch.Tensor, factor: float | Sequence[float]) -> torch.Tensor:
@@ -127,7 +129,7 @@ class NOPGLoss(LossModule):
             expectation inside the normalisation, exact in the limit of zero policy variance).
         next_state_samples: samples of each next-state kernel phi_i; 1 uses its mean ``s'_i``.
         solver_tol, solver_max_iter: BiCGSTAB settings of the sparse backend.
-        seed: seeds the next-state samples and the cross-validation subsample.
+        seed: seeds the next-state samples.
     """
 
     @dataclass
@@ -190,6 +192,13 @@ class NOPGLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    def get_extra_state(self) -> dict:
+        """The sparse solver's warm start ``(q [n], mu [n])`` of the last update, or None."""
+        return {"warm_start": self._warm_start}
+
+    def set_extra_state(self, state: dict) -> None:
+        self._warm_start = state["warm_start"]
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """The NOPG loss of the dataset ``tensordict`` (batch ``[n]``) under the actor."""
         problem = self._prepare(tensordict)
@@ -240,12 +249,20 @@ class NOPGLoss(LossModule):
         for key, value in entries.items():
             _check_finite(key, value)
         observation, action, next_observation, reward, terminated = entries.values()
-        reward = reward.squeeze(-1)
-        terminated = terminated.squeeze(-1).bool()
         n = observation.shape[0]
         if next_observation.shape != observation.shape:
             raise ValueError(f"{keys.next_observation} has shape {tuple(next_observation.shape)}"
                              f" but {keys.observation} has {tuple(observation.shape)}")
+        for key, value in ((keys.action, action), (keys.reward, reward),
+                           (keys.terminated, terminated)):
+            if value.shape[0] != n:
+                raise ValueError(f"{key!r} has {value.shape[0]} rows but {keys.observation!r} "
+                                 f"has {n}")
+        for key, value in ((keys.reward, reward), (keys.terminated, terminated)):
+            if value.shape[1] != 1:
+                raise ValueError(f"{key!r} must have shape [n, 1], got {tuple(value.shape)}")
+        reward = reward.squeeze(-1)  # [n]
+        terminated = terminated.squeeze(-1).bool()  # [n]
         if self.initial_states.shape[1] != observation.shape[1]:
             raise ValueError(f"initial_states have {self.initial_states.shape[1]} dims, the "
                              f"observations {observation.shape[1]}")
@@ -256,6 +273,10 @@ class NOPGLoss(LossModule):
             action_factor=self.factors[1], next_state_factor=self.factors[2])
         bandwidths = Bandwidths(*(b.to(torch.float64) for b in
                                   (bandwidths.state, bandwidths.action, bandwidths.next_state)))
+        for name, value, dim in (("state", bandwidths.state, observation.shape[1]),
+                                 ("action", bandwidths.action, action.shape[1]),
+                                 ("next-state", bandwidths.next_state, observation.shape[1])):
+            check_bandwidth(value, dim, name=f"the {name} bandwidth")
         next_queries = self._next_state_queries(next_observation, bandwidths)
         queries = torch.cat([next_queries, self.initial_states])  # [m, ds]
         states = observation.to(torch.float64)
@@ -274,7 +295,8 @@ class NOPGLoss(LossModule):
             queries=queries, neighbours=neighbours,
             support_actions=actions if neighbours is None else actions[neighbours],
             log_psi=log_psi, p_columns=p_columns)
-        self._warm_start = None
+        if self._warm_start is not None and self._warm_start[0].shape[0] != n:
+            self._warm_start = None  # a guess for another number of samples
         return self._problem
 
     def _next_state_queries(self, next_observation: torch.Tensor,

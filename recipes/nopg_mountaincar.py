@@ -158,7 +158,7 @@ def train(config: NOPGMountainCarConfig,
     eval_env = make_env(ENV_NAME)
     update = gradient_step(loss, lambda: data, [(optimizer, 1)],
                            log_keys=("return_estimate", "solver_residual"))
-    train_offline(update, objects={"actor": actor, "optimizer": optimizer},
+    train_offline(update, objects={"loss": loss, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
                                                    max_steps=MAX_STEPS, seed=config.seed),

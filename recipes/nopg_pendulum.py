@@ -131,7 +131,7 @@ def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
     initial = None if run.resume else _portrait_values(loss, data)
     update = gradient_step(loss, lambda: data, [(optimizer, 1)],
                            log_keys=("return_estimate", "solver_residual"))
-    train_offline(update, objects={"actor": actor, "optimizer": optimizer},
+    train_offline(update, objects={"loss": loss, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=1,
                                                    max_steps=EVAL_STEPS, seed=config.seed),

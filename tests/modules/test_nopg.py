@@ -286,12 +286,36 @@ def test_keys_can_be_remapped():
     (lambda d: d["observation"].__setitem__((0, 0), float("nan")), ValueError,
      "'observation' contains 1 NaN or inf"),
     (lambda d: d.set("action", d["action"].squeeze(-1)), ValueError, r"shape \[n, d\]"),
+    (lambda d: d.set(("next", "reward"), d["next", "reward"].expand(-1, 2)), ValueError,
+     r"'reward'\) must have shape \[n, 1\], got \(40, 2\)"),
+    (lambda d: d.set(("next", "terminated"), d["next", "terminated"].expand(-1, 3)), ValueError,
+     r"'terminated'\) must have shape \[n, 1\], got \(40, 3\)"),
 ])
-def test_bad_datasets_are_refused(mutate, error, message):
+@pytest.mark.parametrize("backend", ["dense", "sparse"])
+def test_bad_datasets_are_refused(mutate, error, message, backend):
     data, s0 = random_problem(seed=13)
     mutate(data)
     with pytest.raises(error, match=message):
-        NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0)(data)
+        NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0, backend=backend)(data)
+
+
+@pytest.mark.parametrize("bandwidths, message", [
+    (Bandwidths(BANDWIDTHS.state[:1], BANDWIDTHS.action, BANDWIDTHS.next_state),
+     r"the state bandwidth must have shape \[2\], got \(1,\)"),
+    (Bandwidths(BANDWIDTHS.state, BANDWIDTHS.action.repeat(3), BANDWIDTHS.next_state),
+     r"the action bandwidth must have shape \[1\], got \(3,\)"),
+    (Bandwidths(-BANDWIDTHS.state, BANDWIDTHS.action, BANDWIDTHS.next_state),
+     "the state bandwidth must be positive and finite"),
+    (Bandwidths(BANDWIDTHS.state, BANDWIDTHS.action, BANDWIDTHS.next_state * float("inf")),
+     "the next-state bandwidth must be positive and finite"),
+])
+@pytest.mark.parametrize("backend", ["dense", "sparse"])
+def test_bad_bandwidths_are_refused_by_both_backends(bandwidths, message, backend):
+    data, s0 = random_problem(seed=13)
+    loss = NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0, bandwidths=bandwidths,
+                    backend=backend)
+    with pytest.raises(ValueError, match=message):
+        loss(data)
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -45,8 +45,12 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     assert_same_metrics(a, b)
 
 
-def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypatch):
-    argv = [*SMOKE, "--policy", "stochastic", "--updates", "30", "--seed", "1"]
+@pytest.mark.parametrize("backend", ["dense", "sparse"])
+def test_resume_after_a_crash_ends_like_an_uninterrupted_run(backend, tmp_path, monkeypatch):
+    """The sparse backend warm-starts its solver from the last update; the checkpoint keeps
+    that start, or the resumed run's solutions (and so its metrics) drift."""
+    argv = [*SMOKE, "--policy", "stochastic", "--updates", "30", "--seed", "1",
+            "--backend", backend]
     logged = assert_crash_and_resume_match(nopg_mountaincar, argv, tmp_path, monkeypatch,
                                            kill_at_save=2, saver=offline)
     assert logged == [10, 20]
