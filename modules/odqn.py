@@ -280,7 +280,7 @@ class ODQNLoss(EnsembleQLoss):
                 next_q[:, 1:], next_q[:, 0], discount, eta)
             ordinary_target = reward.unsqueeze(-1) + discount.unsqueeze(-1) * unbiased
             kl = belief_kl(optimistic, discount, eta)  # [B]
-            violated = kl > self.iota_max
+            violated = ~(kl <= self.iota_max)  # a NaN divergence counts as violated
             self.violations += violated.sum()
             self.constraints += violated.numel()
         mask = tensordict.get(self.tensor_keys.bootstrap_mask)

@@ -167,6 +167,16 @@ def test_eta_adapts_from_the_violations_counted_between_target_updates() -> None
     assert float(restored.eta) == pytest.approx(2.0 / 5.5)
 
 
+def test_a_nan_divergence_counts_as_a_violated_constraint() -> None:
+    """A NaN KL (values that overflowed) must lower eta, not pass for a satisfied constraint."""
+    table = TABLE.clone()
+    table[1, 1, 0] = float("nan")  # the next state's value of one ordinary head
+    loss = ODQNLoss(ensemble(table), gamma=GAMMA, eta=2.0, iota_max=0.01)
+    out = loss(batch(**DATA, mask=[[1.0, 1.0], [1.0, 1.0]]))
+    assert math.isnan(out["kl_mean"].item())
+    assert (int(loss.violations), int(loss.constraints)) == (1, 2)  # sample 1 is terminal
+
+
 def test_errors_name_the_problem() -> None:
     with pytest.raises(ValueError, match="eta must be finite and > 0"):
         ODQNLoss(ensemble(TABLE), gamma=GAMMA, eta=0.0)

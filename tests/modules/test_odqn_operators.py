@@ -56,8 +56,14 @@ def test_large_eta_is_finite_and_tends_to_the_max() -> None:
 def test_bonus_is_non_negative_and_matches_the_cumulant_expansion() -> None:
     generator = torch.Generator().manual_seed(0)
     next_values = torch.randn(200, 7, generator=generator, dtype=torch.float64) * 3.0  # [200, M=7]
-    for eta in (1e-3, 0.1, 1.0, 30.0):
-        assert (optimistic_bonus(next_values, 0.95, eta) >= 0).all()
+    for eta in (0.1, 1.0, 30.0):
+        # the plain formula (1/eta) log mean exp(eta gamma v) - gamma mean v, accurate here;
+        # Jensen makes it >= 0, so matching it checks the sign too
+        direct = ((torch.logsumexp(eta * 0.95 * next_values, -1) - math.log(7)) / eta
+                  - 0.95 * next_values.mean(-1))
+        assert bool((direct > 0).all())
+        torch.testing.assert_close(optimistic_bonus(next_values, 0.95, eta), direct,
+                                   rtol=1e-12, atol=1e-12)
     variance = next_values.var(-1, unbiased=False)  # M_2, the ensemble's central 2nd moment
     for eta in (1e-4, 1e-8, 1e-13):
         leading = eta * 0.95**2 * variance / 2  # eq. 7.8's expansion, to first order in eta

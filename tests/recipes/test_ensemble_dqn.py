@@ -36,7 +36,7 @@ def test_odqn_logs_its_bonus_and_adapts_eta(tmp_path):
     for column in ("train/loss_ordinary", "train/loss_exploration", "train/bonus_mean",
                    "train/kl_mean", "train/violation_ratio", "train/q_spread"):
         assert metrics[column].notna().all()
-    assert (metrics["train/bonus_mean"] >= 0).all()
+    assert (metrics["train/bonus_mean"] > 0).all()  # the heads disagree: a bonus, not 0
     # eta starts at 1 and is adapted every 50 updates (eq. 7.15): it has moved
     assert (metrics["train/eta"] != 1.0).all()
     fixed = run(odqn_acrobot, tmp_path / "fixed", "--algo", "odqn", "--adaptive-eta", "false")
