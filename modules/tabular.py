@@ -96,8 +96,21 @@ class TabularAgent(ABC):
         return self.tables.shape[0]
 
     @property
+    def num_states(self) -> int:
+        return self.tables.shape[-2]
+
+    @property
     def num_actions(self) -> int:
         return self.tables.shape[-1]
+
+    @staticmethod
+    def _check_index(name: str, value: Tensor, size: int) -> None:
+        """Raises ValueError unless ``value`` holds integers in ``[0, size)`` (a negative index
+        would silently wrap around to another cell)."""
+        if value.dtype.is_floating_point or value.dtype == torch.bool:
+            raise ValueError(f"{name} must be integers, got {value.dtype}")
+        if value.numel() and not bool(((value >= 0) & (value < size)).all()):
+            raise ValueError(f"{name} must be in [0, {size}), got {value.tolist()}")
 
     def begin_episode(self, runs: Tensor | None = None) -> None:
         """Draw the acting head of the runs whose episode starts (bool ``[R]``; all if None)."""
@@ -116,6 +129,7 @@ class TabularAgent(ABC):
 
     def act(self, state: Tensor) -> Tensor:
         """Epsilon-greedy actions ``[R]`` (int64) of the behaviour policy at ``state [R]``."""
+        self._check_index("state", state, self.num_states)
         greedy = _argmax_random_ties(self.behaviour_values(state), self.generator)
         explore = torch.rand(self.num_runs, generator=self.generator) < self.epsilon
         uniform = torch.randint(self.num_actions, (self.num_runs,), generator=self.generator)
@@ -124,6 +138,7 @@ class TabularAgent(ABC):
     def greedy_action(self, state: Tensor) -> Tensor:
         """The evaluation policy's actions ``[R]``: majority vote of the voting tables, ties
         drawn from ``eval_generator`` (the learning draws are left alone)."""
+        self._check_index("state", state, self.num_states)
         q = self.tables[self._runs, self.first_head:, state]  # [R, M', A]
         return majority_vote(q, self.eval_generator)
 
@@ -138,6 +153,9 @@ class TabularAgent(ABC):
             if value.shape != (self.num_runs,):
                 raise ValueError(f"{name} must have shape [{self.num_runs}] (one per run), "
                                  f"got {tuple(value.shape)}")
+        self._check_index("state", state, self.num_states)
+        self._check_index("next_state", next_state, self.num_states)
+        self._check_index("action", action, self.num_actions)
         next_q = self.tables[self._runs, :, next_state]  # [R, M, A]
         discount = self.gamma * (~terminated.bool()).to(torch.float64)  # [R]
         target = self.targets(reward.to(torch.float64), next_q, discount)  # [R, M]

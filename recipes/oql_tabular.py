@@ -222,8 +222,10 @@ def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     learners, eval_envs = {}, {}
-    for index, algo in enumerate(config.algos):
-        seed = config.seed + 1000 * index
+    for algo in config.algos:
+        # by the algorithm's place in ALGOS, not in --algos: a run of one algorithm alone
+        # repeats its runs of the default four-algorithm command
+        seed = config.seed + 1000 * ALGOS.index(algo)
         env = make_task(config, batch_size=config.seeds, seed=seed)
         learners[algo] = Learner(make_agent(algo, config, env, seed), env,
                                  MAX_REWARD[config.env])

@@ -176,3 +176,27 @@ def test_errors_name_the_problem() -> None:
     agent = q_learning(3, 2, runs=2)
     with pytest.raises(ValueError, match=r"state must have shape \[2\]"):
         agent.update(one(0), one(0), t([0.0]), one(1), torch.tensor([False]))
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("action", -1, r"action must be in \[0, 2\), got \[-1\]"),
+    ("action", 2, r"action must be in \[0, 2\), got \[2\]"),
+    ("state", 3, r"state must be in \[0, 3\), got \[3\]"),
+    ("next_state", -3, r"next_state must be in \[0, 3\), got \[-3\]"),
+])
+def test_indices_outside_the_tables_are_refused_and_nothing_changes(field, value,
+                                                                    message) -> None:
+    """A negative index would wrap around to another cell instead of failing."""
+    agent = q_learning(3, 2)
+    before = agent.tables.clone()
+    transition = dict(state=one(0), action=one(1), reward=t([1.0]), next_state=one(0),
+                      terminated=torch.tensor([False])) | {field: one(value)}
+    with pytest.raises(ValueError, match=message):
+        agent.update(**transition)
+    assert torch.equal(agent.tables, before)
+    with pytest.raises(ValueError, match=r"state must be in \[0, 3\)"):
+        agent.act(one(-1))
+    with pytest.raises(ValueError, match=r"state must be in \[0, 3\)"):
+        agent.greedy_action(one(5))
+    with pytest.raises(ValueError, match="state must be integers"):
+        agent.act(t([0.0]))

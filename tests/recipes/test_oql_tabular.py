@@ -94,11 +94,25 @@ def test_evaluating_more_often_does_not_change_the_learning(tmp_path) -> None:
                                   pd.read_csv(tmp_path / "b" / "first_max_reward.csv"))
 
 
+def test_an_algorithm_run_alone_repeats_its_runs_among_the_others(tmp_path) -> None:
+    together = run_recipe(tmp_path / "all", "--preset", "smoke", "--env", "taxi")
+    alone = run_recipe(tmp_path / "oql", "--preset", "smoke", "--env", "taxi", "--algos", "oql")
+    columns = [c for c in alone.columns if c.startswith(("eval/oql/", "train/oql/"))]
+    pd.testing.assert_frame_equal(together[columns], alone[columns])
+    first_max = pd.read_csv(tmp_path / "all" / "first_max_reward.csv")
+    pd.testing.assert_frame_equal(first_max[first_max.algo == "oql"].reset_index(drop=True),
+                                  pd.read_csv(tmp_path / "oql" / "first_max_reward.csv"))
+
+
 def test_oql_finds_the_far_reward_of_a_short_chain(tmp_path) -> None:
-    # 4-chain (start s2, reward 1 two moves right): measured 27 of 32 runs within 600 steps
-    metrics = run_recipe(tmp_path, "--chain-length", "4", "--seeds", "32", "--steps", "600",
-                         "--eval-every", "600", "--algos", "oql")
-    assert metrics["train/oql/found_max"].iloc[-1] >= 0.75
+    # 4-chain (start s2, reward 1 two moves right), 32 runs, 2000 steps: measured OQL 32 and
+    # QL 26 runs that found it (BQL 32). The ensemble, not the exploration head, makes the
+    # difference here: OQL with eta = 1e-6 (no bonus) also finds it in 32 runs.
+    metrics = run_recipe(tmp_path, "--chain-length", "4", "--seeds", "32", "--steps", "2000",
+                         "--eval-every", "2000", "--algos", "ql", "oql")
+    final = metrics.iloc[-1]
+    assert final["train/oql/found_max"] >= 0.9
+    assert final["train/oql/found_max"] > final["train/ql/found_max"]
 
 
 def test_config_errors_name_the_problem(tmp_path) -> None:
