@@ -16,12 +16,14 @@ The estimators (:func:`gpomdp_gradient`), with :math:`E_t` the episodes that rea
 :math:`t` and an optional per-step, per-parameter baseline :math:`b_{t,k}`:
 
 - importance sampling (eq. 5.3, unbiased):
-  :math:`\hat g_k = \sum_t \gamma^t \frac{1}{|E_t|} \sum_{e \in E_t}
-  \rho_{e,t} (r_{e,t} - b_{t,k}) S_{e,t,k}`;
+  :math:`\hat g_k = \sum_t \gamma^t \frac{1}{E} \sum_{e \in E_t}
+  \rho_{e,t} (r_{e,t} - b_{t,k}) S_{e,t,k}`: the mean over episodes of each episode's sum,
+  an episode adding nothing after its end (eq. 5.3's expectation is over whole episodes);
 - normalised (weighted, self-normalised) importance sampling, per decision:
   :math:`\hat g_k = \sum_t \gamma^t \sum_{e \in E_t} w_{e,t} (r_{e,t} - b_{t,k}) S_{e,t,k}`,
-  :math:`w_{e,t} = \rho_{e,t} / \sum_{e' \in E_t} \rho_{e',t}` (a softmax of the
-  cumulative log-ratios over episodes; biased, consistent, far lower variance).
+  :math:`w_{e,t} = \rho_{e,t} / \sum_{e'} \rho_{e',t}` over all episodes, an episode that
+  has ended keeping its last :math:`\rho` (a softmax of the cumulative log-ratios over
+  episodes; biased, consistent, far lower variance).
 
 With ``baseline=True``, :math:`b_{t,k}` is the variance-minimising per-step baseline of
 G(PO)MDP (Peters & Schaal, 2008), importance-weighted
@@ -38,8 +40,9 @@ for its generalised baselines). It is invariant to rescaling :math:`\rho_{\cdot,
 plain and the normalised estimators share it. Where every :math:`S_{e,t,k}` is 0 the term
 vanishes whatever the baseline, and :math:`b_{t,k} = 0` is used.
 
-On-policy data (all log-ratios 0, so :math:`\rho = w |E_t| = 1`) reduce both to plain
-G(PO)MDP, :math:`\frac{1}{E} \sum_e \sum_t \gamma^t (r_{e,t} - b_{t,k}) S_{e,t,k}`.
+On-policy data (all log-ratios 0, so :math:`\rho = w E = 1`) reduce both to plain
+G(PO)MDP, :math:`\frac{1}{E} \sum_e \sum_{t < T_e} \gamma^t (r_{e,t} - b_{t,k})
+S_{e,t,k}`, whatever the episodes' lengths :math:`T_e`.
 
 Everything is computed in float64; weights come from cumulative log-ratios (log space).
 Shapes: ``E`` episodes padded to ``T`` steps, ``p`` policy parameters; ``mask [E, T]``
@@ -170,11 +173,13 @@ def gpomdp_gradient(rewards: torch.Tensor, scores: torch.Tensor, log_ratios: tor
                          "episode")
     rewards = rewards.masked_fill(~mask, 0.0)
     cumulative_scores = torch.cumsum(scores.masked_fill(~mask[..., None], 0.0), dim=1)
-    log_w = cumulative_log_weights(log_ratios, mask)  # [E, T]
+    log_w = cumulative_log_weights(log_ratios, mask)  # [E, T], -inf on padding
     if normalised:
-        weights = torch.softmax(log_w, dim=0)  # [E, T], sums to 1 over episodes at each t
+        # an ended episode keeps its last log rho in the normaliser (padding comes last)
+        kept = torch.cumsum(log_ratios.masked_fill(~mask, 0.0), dim=1)  # [E, T]
+        weights = torch.softmax(kept, dim=0)  # [E, T], sums to 1 over episodes at each t
     else:
-        weights = log_w.exp() / mask.sum(0, dtype=torch.float64)  # rho / |E_t|, 0 on padding
+        weights = log_w.exp() / rewards.shape[0]  # rho / E, 0 on padding
         if not bool(weights.isfinite().all()):
             raise ValueError("the importance weights overflow float64 (cumulative log-ratios "
                              f"up to {float(log_w.max()):.0f}): use normalised=True")

@@ -91,7 +91,7 @@ def test_baseline_makes_the_estimate_invariant_to_a_reward_shift():
         assert not torch.allclose(a, no_baseline)
 
 
-def test_padding_is_ignored_and_each_step_averages_over_the_episodes_reaching_it():
+def test_padding_is_ignored_and_an_episode_adds_nothing_after_its_end():
     rewards, scores, log_ratios = random_episodes(e=3, t=4, p=2, seed=3)
     mask = torch.ones(3, 4, dtype=torch.bool)
     mask[2, 2:] = False  # the third episode has two steps
@@ -106,13 +106,27 @@ def test_padding_is_ignored_and_each_step_averages_over_the_episodes_reaching_it
                 x[2, 2:] = 0.0
             torch.testing.assert_close(gpomdp_gradient(*garbage, **kwargs),
                                        gpomdp_gradient(*clean, **kwargs))
-    # on-policy, plain IS: steps 0-1 average 3 episodes, steps 2-3 the first two
+    # on-policy: the mean over the 3 episodes of each one's own sum, the third's of 2 steps
     zeros = torch.zeros_like(rewards)
-    estimate = gpomdp_gradient(rewards, scores, zeros, gamma=0.8, mask=mask)
     cumulative = torch.cumsum(scores, 1)
-    expected = sum(0.8**t * (rewards[:, t, None] * cumulative[:, t])[mask[:, t]].mean(0)
+    expected = sum(0.8**t * (rewards[:, t, None] * cumulative[:, t])[mask[:, t]].sum(0) / 3
                    for t in range(4))
-    torch.testing.assert_close(estimate, expected)
+    for normalised in (False, True):
+        estimate = gpomdp_gradient(rewards, scores, zeros, gamma=0.8, mask=mask,
+                                   normalised=normalised)
+        torch.testing.assert_close(estimate, expected)
+
+
+def test_episodes_of_unequal_length_hand_computed():
+    # on-policy, one parameter: episode 0 one step (r 1, score 1), episode 1 two steps
+    # (r 1, 1; scores 1, 1): (1/E) sum_e sum_t r S_cum = (1 + (1 + 2)) / 2 = 2 (gamma 1)
+    rewards = torch.tensor([[1.0, 0.0], [1.0, 1.0]], dtype=F64)
+    scores = torch.ones(2, 2, 1, dtype=F64)
+    mask = torch.tensor([[True, False], [True, True]])
+    for normalised in (False, True):
+        estimate = gpomdp_gradient(rewards, scores, torch.zeros(2, 2), gamma=1.0, mask=mask,
+                                   normalised=normalised)
+        torch.testing.assert_close(estimate, torch.tensor([2.0], dtype=F64))
 
 
 def test_importance_sampling_is_unbiased_on_a_gaussian_bandit():
