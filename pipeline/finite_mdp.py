@@ -10,7 +10,9 @@ discounted MDP exactly, so that learned Q-functions can be compared with the opt
 Factories for the thesis' tasks:
 
 - :func:`chain_env`: the N-chain of Osband et al. (deep exploration with bootstrapped DQN),
-- :func:`taxi_env`: the maze with flags ("taxi") of Dearden, Friedman and Russell (1998),
+- :func:`taxi_env`: the maze with flags ("taxi") of Dearden, Friedman and Russell (1998):
+  their 6 x 7 grid of 33 free cells (264 states with the flags collected), where thesis
+  section 7.3 and issue 5 say 8 x 8 (the thesis gives no layout of its own),
 - :func:`frozen_lake_env`: Gymnasium's ``FrozenLake-v1``, converted to tables.
 """
 
