@@ -248,9 +248,9 @@ def run_command(run_dir: Path, argv: list[str], threads: int = 1) -> int:
 
     Unless the run resumes (``--resume`` in ``argv``), a ``metrics.csv`` left in ``run_dir``
     by an earlier sweep is deleted first, so a run started over that fails before logging
-    cannot pass off old numbers as its own. The run's math
-    libraries get ``threads`` threads (``OMP_NUM_THREADS``, unless the caller's environment
-    sets it): parallel runs that each spawn a thread per core slow each other down many times.
+    cannot pass off old numbers as its own. The run's math libraries get ``threads`` threads
+    (``OMP_NUM_THREADS``, unless the caller's environment sets it): parallel runs that each
+    spawn a thread per core slow each other down many times.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
     if "--resume" not in argv:
