@@ -23,6 +23,7 @@ EPISODE_STEPS = 1000  # dm_control's time limit of the task (10 s at 0.01 s per 
 RAIL_LIMIT = 1.8  # the slider joint's range in dm_control's cartpole.xml
 # the recipes' data start the cart in +-DATA_CART_RANGE (recipes/nopg_cartpole.py says why)
 DATA_CART_RANGE = 0.5
+INITIAL_STATES_SEED_OFFSET = 1_000_003  # mu_0's seed, from the run's (reset_observations)
 
 
 def pole_angle(observation: np.ndarray) -> float:
@@ -37,10 +38,11 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
     near-upright resets, each episode cut after the first step whose pole angle exceeds
     ``max_angle_deg`` (or at the task's time limit).
 
-    With ``cart_range > 0`` each episode's cart starts uniformly in ``[-cart_range,
-    cart_range]`` instead of dm_control's ``[-0.1, 0.1]`` (pole and velocities as dm_control
-    draws them), so that the data show the reward's fall with the cart's distance from the
-    centre.
+    With ``cart_range > 0`` each episode starts at rest with the pole exactly upright and the
+    cart uniformly in ``[-cart_range, cart_range]``, instead of dm_control's reset (cart in
+    ``[-0.1, 0.1]``, a small random pole angle and velocities: placing the cart inside
+    ``physics.reset_context()`` resets the rest of the state), so that the data show the
+    reward's fall with the cart's distance from the centre.
 
     Observations are ``make_env(ENV_NAME)``'s (cart position, cos and sin of the pole angle,
     then the two velocities; float32). The cut is recorded as ``terminated``: the data stop
@@ -107,10 +109,16 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
 
 
 def reset_observations(count: int, seed: int) -> torch.Tensor:
-    """``[count, 5]`` observations of the task's own (near-upright) reset, ``make_env``'s
-    environment seeded with ``seed`` (the initial-state distribution mu_0 of NOPG)."""
+    """``[count, 5]`` observations of the task's own (near-upright) reset: the initial-state
+    distribution mu_0 of NOPG for a run with ``seed``.
+
+    They are drawn by ``make_env``'s environment seeded with ``seed +
+    INITIAL_STATES_SEED_OFFSET``, not ``seed``: ``evaluate_policy(..., seed=seed)`` starts its
+    episodes from the resets of ``seed``, and NOPG must not be optimised on the very states
+    it is evaluated from.
+    """
     env = make_env(ENV_NAME)
-    env.set_seed(seed)
+    env.set_seed(seed + INITIAL_STATES_SEED_OFFSET)
     states = torch.stack([env.reset()["observation"] for _ in range(count)])
     env.close()
     return states

@@ -15,18 +15,23 @@ three):
 
 - state bandwidths 4 times the cross-validated ones (per-dimension cross-validation picks
   bandwidths fit for one dimension, too narrow for the product kernel over five): with the
-  thesis's unit factors the median return over seeds 0-4 was 505.8, with 4 it was 714.7
+  thesis's unit factors the median return over seeds 0-4 is 525.1, with 4 it is 585.2
   (dm_control's reset data, 2000 updates);
 - data with the cart started in +-0.5, so that they show the reward fall off-centre: on
   dm_control's reset data the policy drifts out of the data's narrow cart band;
 - 500 updates instead of 2000: the return falls with training while NOPG's own estimate
   keeps rising (the policy exploits the kernel model where the data are thin). At 2000
-  updates the median over seeds 0-4 was 669.7 on the +-0.5 data (714.7 on dm_control's).
+  updates the median over seeds 0-4 is 861.2 on the +-0.5 data (585.2 on dm_control's).
 
-The last two were chosen on seeds 0-4 (after 500 updates: 990.2, 960.2, 996.6, 966.0, 978.5;
-median 978.5) and then checked on fresh seeds 5-9 (258.7, 994.8, 999.2, 994.6, 833.0; median
-994.6). Choosing the update count needed the environment's return on the selection seeds,
-so it is a hyper-parameter fixed in advance, not an offline stopping rule.
+The default measures 990.0, 865.2, 975.8, 998.7, 991.2 on seeds 0-4 (median 990.0) and 998.7,
+994.3, 999.2, 981.7, 667.6 on seeds 5-9 (median 994.3). The last two settings were chosen on
+seeds 0-4 and then checked on seeds 5-9, at a time when mu_0 was drawn with the run's own
+seed, so that the 5 evaluation episodes started from 5 of its 15 states (then: median 978.5
+and 994.6; unit factors 505.8, factor 4 714.7, 669.7 at 2000 updates on the +-0.5 data). mu_0
+now has a seed of its own (``pipeline.cartpole.reset_observations``); every figure above is
+measured so, and each choice still holds. Choosing the update count needed the environment's
+return on the selection seeds, so it is a hyper-parameter fixed in advance, not an offline
+stopping rule.
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
 ``train/return_estimate``) and ``learning_curve.png``. Return against dataset size over
@@ -129,7 +134,7 @@ def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
     eval_env = make_env(ENV_NAME)
     update = gradient_step(loss, lambda: data, [(optimizer, 1)],
                            log_keys=("return_estimate", "solver_residual"))
-    train_offline(update, objects={"actor": actor, "optimizer": optimizer},
+    train_offline(update, objects={"loss": loss, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
                                                    max_steps=EPISODE_STEPS, seed=config.seed),

@@ -5,6 +5,7 @@ import torch
 
 from pipeline.cartpole import ENV_NAME, cartpole_random_agent, pole_angle, reset_observations
 from pipeline.envs import make_env
+from pipeline.evaluation import evaluate_policy
 
 
 def test_random_agent_episodes_end_when_the_pole_leaves_the_band():
@@ -43,8 +44,11 @@ def test_cart_range_spreads_the_episode_starts():
     default = cartpole_random_agent(1000, seed=0)
     wide = cartpole_random_agent(1000, seed=0, cart_range=0.5)
     starts = wide["observation"][torch.cat([torch.tensor([True]),
-                                            wide["episode"][1:] != wide["episode"][:-1]]), 0]
-    assert bool((starts.abs() <= 0.5).all()) and starts.abs().max() > 0.3
+                                            wide["episode"][1:] != wide["episode"][:-1]])]
+    assert bool((starts[:, 0].abs() <= 0.5).all()) and starts[:, 0].abs().max() > 0.3
+    # placed at rest with the pole exactly upright: (cos, sin, velocities) = (1, 0, 0, 0)
+    at_rest = torch.tensor([1.0, 0.0, 0.0, 0.0]).expand(len(starts), 4)
+    assert torch.equal(starts[:, 1:], at_rest)
     assert default["observation"][:, 0].abs().max() < 0.3
     # the reward's centred term falls with the cart's distance: the wide data see it
     assert wide["next", "reward"].min() < default["next", "reward"].min()
@@ -65,3 +69,17 @@ def test_reset_observations_are_the_tasks_near_upright_starts():
     assert bool((states[:, 0].abs() <= 0.1).all()) and bool((angles.abs() <= 0.034).all())
     assert torch.equal(states, reset_observations(50, seed=0))
     assert not torch.equal(states, reset_observations(50, seed=1))
+
+
+def test_mu_0_never_holds_the_states_the_evaluation_starts_from():
+    seen = []
+
+    def record_and_push(td):
+        seen.append(td["observation"].clone())
+        return td.set("action", torch.ones(1))
+
+    evaluate_policy(make_env(ENV_NAME), record_and_push, episodes=5, max_steps=1, seed=0)
+    eval_starts = torch.stack(seen)  # [5, 5]: one step per episode
+    mu_0 = reset_observations(15, seed=0)
+    distances = torch.cdist(eval_starts, mu_0)  # [5, 15]
+    assert distances.min() > 1e-4

@@ -18,7 +18,7 @@ def test_paper_preset_restores_table_b5():
 @pytest.mark.slow
 def test_nopg_d_balances_from_3000_random_transitions(tmp_path):
     """Seed 2, the default preset (3000 random transitions, cart started in +-0.5, 500
-    updates): measured 996.6 (see the note of issue 4; the median over seeds 0-4 is 978.5,
-    over the fresh seeds 5-9 994.6)."""
+    updates): measured 975.8 (the median over seeds 0-4 is 990.0, over seeds 5-9 994.3:
+    ``results/nopg_cartpole_3000_default.csv``)."""
     metrics = nopg_cartpole.main(["--seed", "2", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 900
