@@ -24,6 +24,7 @@ RAIL_LIMIT = 1.8  # the slider joint's range in dm_control's cartpole.xml
 # the recipes' data start the cart in +-DATA_CART_RANGE (recipes/nopg_cartpole.py says why)
 DATA_CART_RANGE = 0.5
 INITIAL_STATES_SEED_OFFSET = 1_000_003  # mu_0's seed, from the run's (reset_observations)
+DATA_RESETS_SEED_OFFSET = 2_000_003  # the data's dm_control resets (cartpole_random_agent)
 
 
 def pole_angle(observation: np.ndarray) -> float:
@@ -43,6 +44,11 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
     ``[-0.1, 0.1]``, a small random pole angle and velocities: placing the cart inside
     ``physics.reset_context()`` resets the rest of the state), so that the data show the
     reward's fall with the cart's distance from the centre.
+
+    dm_control's resets are drawn with ``seed + DATA_RESETS_SEED_OFFSET``: with ``seed`` itself
+    they would be the very states ``evaluate_policy(..., seed=seed)`` starts its episodes from
+    (``make_env``'s environment draws the same stream). ``seed`` draws the forces and the cart
+    positions.
 
     Observations are ``make_env(ENV_NAME)``'s (cart position, cos and sin of the pole angle,
     then the two velocities; float32). The cut is recorded as ``terminated``: the data stop
@@ -64,7 +70,8 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
         raise ValueError(f"max_angle_deg must be > 0, got {max_angle_deg}")
     if not 0 <= cart_range < RAIL_LIMIT:
         raise ValueError(f"cart_range must be in [0, {RAIL_LIMIT}), got {cart_range}")
-    env = suite.load("cartpole", "balance", task_kwargs={"random": seed})
+    env = suite.load("cartpole", "balance",
+                     task_kwargs={"random": seed + DATA_RESETS_SEED_OFFSET})
     rng = np.random.default_rng(seed)
     max_angle = math.radians(max_angle_deg)
     observations, actions, next_observations, rewards, episodes = [], [], [], [], []

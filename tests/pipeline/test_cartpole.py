@@ -71,15 +71,24 @@ def test_reset_observations_are_the_tasks_near_upright_starts():
     assert not torch.equal(states, reset_observations(50, seed=1))
 
 
-def test_mu_0_never_holds_the_states_the_evaluation_starts_from():
+def evaluation_starts(seed: int) -> torch.Tensor:
+    """``[5, 5]`` the states ``evaluate_policy`` starts its 5 episodes from."""
     seen = []
 
     def record_and_push(td):
         seen.append(td["observation"].clone())
         return td.set("action", torch.ones(1))
 
-    evaluate_policy(make_env(ENV_NAME), record_and_push, episodes=5, max_steps=1, seed=0)
-    eval_starts = torch.stack(seen)  # [5, 5]: one step per episode
+    evaluate_policy(make_env(ENV_NAME), record_and_push, episodes=5, max_steps=1, seed=seed)
+    return torch.stack(seen)  # one step per episode
+
+
+def test_mu_0_never_holds_the_states_the_evaluation_starts_from():
     mu_0 = reset_observations(15, seed=0)
-    distances = torch.cdist(eval_starts, mu_0)  # [5, 15]
-    assert distances.min() > 1e-4
+    assert torch.cdist(evaluation_starts(0), mu_0).min() > 1e-4  # [5, 15] distances
+
+
+def test_the_data_never_start_an_episode_where_the_evaluation_does():
+    data = cartpole_random_agent(3000, seed=0)  # dm_control's own resets
+    first = torch.cat([torch.tensor([True]), data["episode"][1:] != data["episode"][:-1]])
+    assert torch.cdist(evaluation_starts(0), data["observation"][first]).min() > 1e-4
