@@ -81,12 +81,13 @@ class NOPGPendulumConfig(RecipeConfig):
                 "lr, grid_bandwidth_scale and action_factor must be > 0")
         require(len(self.state_factor) == 3 and min(self.state_factor) > 0,
                 f"state_factor needs 3 positive factors, got {self.state_factor}")
+        require(self.dataset_size >= 2, f"dataset_size must be >= 2, got {self.dataset_size}")
         if self.dataset == "grid":
+            # k >= 3 angles: with 2 the grid's two angles coincide and its spacing is 0
             k = math.isqrt(self.dataset_size // 2)
-            require(self.dataset_size == 2 * k * k and k >= 2,
-                    f"a grid dataset has 2 k^2 transitions (200, 450, 800, ...), "
-                    f"got {self.dataset_size}")
-        require(self.dataset_size >= 2, "dataset_size must be >= 2")
+            require(self.dataset_size == 2 * k * k and k >= 3,
+                    f"a grid dataset has 2 k^2 transitions with k >= 3 (18, 32, ..., 200, 450, "
+                    f"800, ...), got {self.dataset_size}")
 
 
 PRESETS: dict[str, dict] = {
@@ -128,7 +129,7 @@ def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
                     seed=config.seed)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME, max_episode_steps=EVAL_STEPS)
-    initial = None if run.resume else _portrait_values(loss, data)
+    initial = _portrait_values(loss, data)  # a resumed run's actor still has its initial weights
     update = gradient_step(loss, lambda: data, [(optimizer, 1)],
                            log_keys=("return_estimate", "solver_residual"))
     train_offline(update, objects={"loss": loss, "optimizer": optimizer},
@@ -158,10 +159,10 @@ def _portrait_values(loss: NOPGLoss, data: TensorDict, resolution: int = 60) -> 
     return {"theta": theta, "theta_dot": theta_dot, "value": value, "visits": visits}
 
 
-def _plot_phase_portraits(before: dict | None, after: dict, path) -> None:
+def _plot_phase_portraits(before: dict, after: dict, path) -> None:
     from matplotlib.figure import Figure
 
-    panels = [("after", after)] if before is None else [("before", before), ("after", after)]
+    panels = [("before", before), ("after", after)]
     fig = Figure(figsize=(9, 3.8 * len(panels)), layout="constrained")
     axes = fig.subplots(len(panels), 2, squeeze=False)
     extent = (-math.pi, math.pi, -8.0, 8.0)

@@ -33,9 +33,14 @@ def test_random_dataset_bandwidths_use_the_factors():
     torch.testing.assert_close(scaled.action, plain.action * 25.0)
 
 
-def test_impossible_grid_size_is_refused():
-    with pytest.raises(ConfigError, match="a grid dataset has 2 k\\^2 transitions"):
-        NOPGPendulumConfig(dataset_size=451)
+@pytest.mark.parametrize("size, message", [
+    (451, "a grid dataset has 2 k\\^2 transitions"),
+    (8, "with k >= 3"),  # k = 2: both grid angles are the same point, zero bandwidths
+    (-2, "dataset_size must be >= 2, got -2"),
+])
+def test_impossible_grid_size_is_refused(size, message):
+    with pytest.raises(ConfigError, match=message):
+        NOPGPendulumConfig(dataset_size=size)
 
 
 @pytest.mark.parametrize("policy", ["deterministic", "stochastic"])
@@ -51,6 +56,10 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypat
     logged = assert_crash_and_resume_match(nopg_pendulum, argv, tmp_path, monkeypatch,
                                            kill_at_save=2, saver=offline)
     assert logged == [10, 20]
+    # the portraits before and after optimisation, the resumed run's too
+    full, resumed = ((tmp_path / run / "phase_portrait.png").read_bytes()
+                     for run in ("full", "crashed"))
+    assert full == resumed
 
 
 @pytest.mark.slow
