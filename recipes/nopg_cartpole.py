@@ -15,21 +15,22 @@ three):
 
 - state bandwidths 4 times the cross-validated ones (per-dimension cross-validation picks
   bandwidths fit for one dimension, too narrow for the product kernel over five): with the
-  thesis's unit factors the median return over seeds 0-4 is 525.1, with 4 it is 585.2
+  thesis's unit factors the median return over seeds 0-4 is 476.6, with 4 it is 556.1
   (dm_control's reset data, 2000 updates);
 - data with the cart started in +-0.5, so that they show the reward fall off-centre: on
   dm_control's reset data the policy drifts out of the data's narrow cart band;
 - 500 updates instead of 2000: the return falls with training while NOPG's own estimate
   keeps rising (the policy exploits the kernel model where the data are thin). At 2000
-  updates the median over seeds 0-4 is 861.2 on the +-0.5 data (585.2 on dm_control's).
+  updates the median over seeds 0-4 is 861.2 on the +-0.5 data (556.1 on dm_control's).
 
 The default measures 990.0, 865.2, 975.8, 998.7, 991.2 on seeds 0-4 (median 990.0) and 998.7,
 994.3, 999.2, 981.7, 667.6 on seeds 5-9 (median 994.3). The last two settings were chosen on
 seeds 0-4 and then checked on seeds 5-9, at a time when mu_0 was drawn with the run's own
 seed, so that the 5 evaluation episodes started from 5 of its 15 states (then: median 978.5
 and 994.6; unit factors 505.8, factor 4 714.7, 669.7 at 2000 updates on the +-0.5 data). mu_0
-now has a seed of its own (``pipeline.cartpole.reset_observations``); every figure above is
-measured so, and each choice still holds. Choosing the update count needed the environment's
+now has a seed of its own (``pipeline.cartpole.reset_observations``), and so do the data's
+dm_control resets (with ``cart_range=0`` they were the evaluation's start states); every
+figure above is measured so, and each choice still holds. Choosing the update count needed the environment's
 return on the selection seeds, so it is a hyper-parameter fixed in advance, not an offline
 stopping rule.
 
