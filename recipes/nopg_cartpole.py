@@ -30,9 +30,9 @@ seed, so that the 5 evaluation episodes started from 5 of its 15 states (then: m
 and 994.6; unit factors 505.8, factor 4 714.7, 669.7 at 2000 updates on the +-0.5 data). mu_0
 now has a seed of its own (``pipeline.cartpole.reset_observations``), and so do the data's
 dm_control resets (with ``cart_range=0`` they were the evaluation's start states); every
-figure above is measured so, and each choice still holds. Choosing the update count needed the environment's
-return on the selection seeds, so it is a hyper-parameter fixed in advance, not an offline
-stopping rule.
+figure above is measured so, and each choice still holds. Choosing the update count needed
+the environment's return on the selection seeds, so it is a hyper-parameter fixed in
+advance, not an offline stopping rule.
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
 ``train/return_estimate``) and ``learning_curve.png``. Return against dataset size over
