@@ -109,8 +109,10 @@ class TabularAgent(ABC):
         would silently wrap around to another cell)."""
         if value.dtype.is_floating_point or value.dtype == torch.bool:
             raise ValueError(f"{name} must be integers, got {value.dtype}")
-        if value.numel() and not bool(((value >= 0) & (value < size)).all()):
-            raise ValueError(f"{name} must be in [0, {size}), got {value.tolist()}")
+        if value.numel():
+            low, high = torch.aminmax(value)  # one pass: this runs on every step
+            if int(low) < 0 or int(high) >= size:
+                raise ValueError(f"{name} must be in [0, {size}), got {value.tolist()}")
 
     def begin_episode(self, runs: Tensor | None = None) -> None:
         """Draw the acting head of the runs whose episode starts (bool ``[R]``; all if None)."""
