@@ -4,14 +4,19 @@ Every ``eval_every`` updates the policy is evaluated, a row is logged to ``metri
 checkpoint is written, so a killed run resumes (``--resume``) where its last checkpoint was
 and ends with the same metrics as an uninterrupted one. :func:`gradient_step` builds the
 update of a TorchRL loss: the whole dataset per step (NOPG) or a minibatch sampled from a
-replay buffer (the offline actor-critic baselines).
+replay buffer (the offline actor-critic baselines). With a :class:`BestPolicy`, the loop also
+keeps a copy of the policy that scored best and evaluates that copy once more at the end, on
+episodes of its own, so that "the best policy during training" has a figure that was not used
+to pick it.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -30,11 +35,14 @@ def gradient_step(loss: Callable[[TensorDictBase], TensorDictBase],
                   sample: Callable[[], TensorDictBase],
                   optimizers: Sequence[tuple[torch.optim.Optimizer, int]], *,
                   log_keys: Sequence[str] = (),
-                  after_step: Callable[[], None] | None = None) -> Update:
+                  after_step: Callable[[], None] | None = None,
+                  after_step_every: int = 1) -> Update:
     """The update that backpropagates the sum of every ``loss_*`` entry of
     ``loss(sample())`` and steps each ``(optimizer, every)`` of ``optimizers`` on the updates
-    whose index is a multiple of ``every`` (TD3's delayed actor: ``every = 2``), then calls
-    ``after_step`` (a target-network update); it returns ``{key: value}`` of ``log_keys``.
+    whose index is a multiple of ``every`` (TD3's delayed actor: ``every = 2``), then, on the
+    updates whose index is a multiple of ``after_step_every``, calls ``after_step`` (a
+    target-network update: TD3 moves its targets with the delayed actor); it returns
+    ``{key: value}`` of ``log_keys``.
 
     Summing the ``loss_*`` entries is the same as stepping each on its own: TorchRL's
     actor-critic losses detach the critic inside the actor's loss and the actor inside the
@@ -49,16 +57,30 @@ def gradient_step(loss: Callable[[TensorDictBase], TensorDictBase],
         for optimizer, every in optimizers:
             if index % every == 0:
                 optimizer.step()
-        if after_step is not None:
+        if after_step is not None and index % after_step_every == 0:
             after_step()
         return {key: result[key].item() for key in log_keys}
 
     return update
 
 
+@dataclass(frozen=True)
+class BestPolicy:
+    """Keep the policy with the best ``eval/return_mean`` and evaluate it again at the end.
+
+    ``policy`` is the module that ``evaluate`` runs; its weights are copied into a private
+    copy (checkpointed as ``best_policy``) whenever an evaluation beats every earlier one, and
+    after the last update ``evaluate_copy(copy)`` returns the copy's returns ``[episodes]`` on
+    episodes that played no part in picking it (other initial states, typically more of them).
+    """
+
+    policy: torch.nn.Module
+    evaluate_copy: Callable[[torch.nn.Module], torch.Tensor]
+
+
 def train_offline(update: Update, *, objects: dict, updates: int, eval_every: int,
                   evaluate: Callable[[], torch.Tensor], out: Path, run: Run,
-                  desc: str = "train") -> None:
+                  desc: str = "train", best_policy: BestPolicy | None = None) -> None:
     """Call ``update`` ``updates`` times, evaluating every ``eval_every`` updates.
 
     ``evaluate()`` returns the returns ``[episodes]`` of the current policy; each evaluation
@@ -67,8 +89,12 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
     policy a practitioner keeps by checking it on the system, as the thesis does for offline
     DDPG), ``time/elapsed_s`` and ``time/update_s`` (the mean seconds per update,
     evaluations left out), then checkpoints ``objects`` (modules, optimisers, buffers by
-    name).
+    name). With ``best_policy`` the last row also holds ``eval/best_heldout_return_mean``, the
+    best policy's mean return on episodes of its own (:class:`BestPolicy`).
     """
+    if best_policy is not None:
+        best_copy = copy.deepcopy(best_policy.policy)
+        objects = {**objects, "best_policy": best_copy}
     counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0, "best_return": -math.inf}
     if run.resume:
         counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
@@ -84,7 +110,14 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
             bar.update(1)
         counters["update_s"] += time.perf_counter() - update_start
         returns = evaluate()
-        counters["best_return"] = max(counters["best_return"], returns.mean().item())
+        if returns.mean().item() > counters["best_return"]:
+            counters["best_return"] = returns.mean().item()
+            if best_policy is not None:
+                best_copy.load_state_dict(best_policy.policy.state_dict())
+        heldout = {}
+        if best_policy is not None and counters["updates"] >= updates:
+            heldout["eval/best_heldout_return_mean"] = (
+                best_policy.evaluate_copy(best_copy).mean().item())
         counters["elapsed_s"] = time.perf_counter() - start
         logger.log(counters["updates"], {
             **{f"train/{key}": value for key, value in scalars.items()},
@@ -93,6 +126,7 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
             "eval/return_best": counters["best_return"],
             "time/elapsed_s": counters["elapsed_s"],
             "time/update_s": counters["update_s"] / counters["updates"],
+            **heldout,
         })
         bar.set_postfix(eval_return=f"{returns.mean().item():.1f}")
         save_checkpoint(out / CHECKPOINT_FILE, objects, counters)

@@ -10,24 +10,32 @@ with the environment:
 - ``ddpg``: TorchRL's ``DDPGLoss`` on the fixed buffer (target actor and critic, soft
   updates). As in the thesis, its figure is the best policy found during training
   (``eval/return_best``): offline DDPG diverges, and checking every policy on the system is
-  how it is used.
+  how it is used. That figure is the maximum over the evaluations of one fixed set of
+  episodes, so it is biased upwards; the best policy is therefore kept and, after the last
+  update, evaluated once more on ``heldout_episodes`` episodes from other initial states
+  (``eval/best_heldout_return_mean``, in the last row; for every algorithm).
 - ``td3bc``: ``TD3BCLoss`` (Fujimoto & Gu, 2021): TD3 with twin critics, target-policy noise
   and a delayed actor whose loss adds ``(a - a_data)^2`` with weight ``alpha`` normalised
-  by the critic's scale.
+  by the critic's scale; the target networks move with the delayed actor, and observations
+  are standardised by the data's mean and standard deviation (+1e-3), as in the paper.
 - ``iql``: ``IQLLoss`` (Kostrikov et al., 2022): an expectile value function, twin critics
-  bootstrapped from it, and advantage-weighted regression of the actor on the data.
+  bootstrapped from it, and advantage-weighted regression of the actor on the data. Left
+  out from the paper's locomotion settings: its reward normalisation and the cosine schedule
+  of the actor's learning rate.
 
-The policy is NOPG's (``modules/policies.py``: one hidden layer of ``hidden`` ReLU units, a
-``tanh`` bounded action); IQL needs a density, so it takes NOPG-S's Gaussian head (mean
-``tanh(f(s))``, standard deviation ``sigmoid(g(s))``) and is evaluated by its mean. Critics:
-MLPs of ``critic_hidden`` ReLU units over (observation, action). Evaluation: the mean return of
-``eval_episodes`` greedy episodes from the same initial states as the NOPG recipes
-(cart-pole: 1000 steps of ``dmc:cartpole/balance``; mountain car: ``gym:MountainCarContinuous-v0``
-to its time limit).
+Every critic regresses with ``critic_loss`` (default the papers' squared error; TorchRL's
+TD3+BC and IQL losses default to Huber). The policy is NOPG's (``modules/policies.py``: one
+hidden layer of ``hidden`` ReLU units, a ``tanh`` bounded action); IQL needs a density, so it
+takes NOPG-S's Gaussian head (mean ``tanh(f(s))``, standard deviation ``sigmoid(g(s))``) and
+is evaluated by its mean. Critics: MLPs of ``critic_hidden`` ReLU units over (observation,
+action). Evaluation: the mean return of ``eval_episodes`` greedy episodes from the first
+``eval_episodes`` initial states of the NOPG recipes' evaluation (cart-pole: 1000 steps of
+``dmc:cartpole/balance``, NOPG evaluates 5; mountain car: ``gym:MountainCarContinuous-v0`` to
+its time limit, NOPG evaluates 20).
 
 Outputs: ``metrics.csv`` (``eval/return_mean``, ``eval/return_best``, the last update's losses
-every ``eval_every`` updates) and ``learning_curve.png``. Return against dataset size, with
-the sweep::
+every ``eval_every`` updates; ``eval/best_heldout_return_mean`` in the last row) and
+``learning_curve.png``. Return against dataset size, with the sweep::
 
     python -m pipeline.sweep recipes.offline_baselines --seeds 0 1 2 3 4 \\
         --vary algo=ddpg,td3bc,iql --vary dataset_size=100,300,1000,3000,10000 \\
@@ -45,6 +53,7 @@ import pandas as pd
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase, ObservationNorm, TransformedEnv
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 
@@ -58,12 +67,14 @@ from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mounta
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import gradient_step, train_offline
+from pipeline.offline import BestPolicy, gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.offline_baselines"
 MOUNTAINCAR_ENV = "gym:MountainCarContinuous-v0"
 MOUNTAINCAR_STEPS = 999  # the environment's time limit
+HELDOUT_SEED_OFFSET = 7_000_003  # the best policy's own episodes, apart from every other seed
+NORMALISATION_EPS = 1e-3  # TD3+BC's addition to the standard deviation
 OBSERVATION_DIMS = {"cartpole": 5, "mountaincar": 2}
 LABELS = {"ddpg": "offline DDPG", "td3bc": "TD3+BC", "iql": "IQL"}
 LOG_KEYS = {"ddpg": ("loss_actor", "loss_value", "pred_value_max"),
@@ -91,10 +102,18 @@ class OfflineBaselinesConfig(RecipeConfig):
     tau: float = param(0.005, "Soft target-update rate.")
     policy_delay: int = param(2, "TD3+BC: critic updates per actor update.")
     td3bc_alpha: float = param(2.5, "TD3+BC: weight of the Q term against behaviour cloning.")
+    normalize_observations: bool | None = param(
+        None, "Standardise observations by the data's mean and std (+1e-3), in the data and "
+              "at evaluation (None: for td3bc only, as its paper does).")
+    critic_loss: Literal["l2", "smooth_l1"] = param(
+        "l2", "Regression loss of the critics and IQL's value (the papers' l2; TorchRL's "
+              "TD3+BC and IQL default to smooth_l1).")
     iql_expectile: float = param(0.7, "IQL: expectile of the value function.")
     iql_temperature: float = param(3.0, "IQL: inverse temperature of the advantage weights.")
     eval_episodes: int = param(5, "Greedy evaluation episodes.")
     eval_every: int = param(1000, "Updates between evaluations and checkpoints.")
+    heldout_episodes: int = param(20, "Episodes, from initial states of their own, on which "
+                                      "the best policy is evaluated after the last update.")
 
     def validate(self) -> None:
         require(self.dataset_size >= 2, f"dataset_size must be >= 2, got {self.dataset_size}")
@@ -102,7 +121,7 @@ class OfflineBaselinesConfig(RecipeConfig):
         require(1 <= self.demonstrations <= HUMAN_DEMOS_EPISODES,
                 f"demonstrations must be in 1-{HUMAN_DEMOS_EPISODES}, got {self.demonstrations}")
         for name in ("updates", "batch_size", "hidden", "policy_delay", "eval_episodes",
-                     "eval_every"):
+                     "eval_every", "heldout_episodes"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
         require(self.updates % self.eval_every == 0,
                 f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
@@ -119,7 +138,7 @@ class OfflineBaselinesConfig(RecipeConfig):
 
 PRESETS: dict[str, dict] = {
     "smoke": dict(dataset_size=300, updates=40, eval_every=20, batch_size=32,
-                  critic_hidden=(32, 32), eval_episodes=1),
+                  critic_hidden=(32, 32), eval_episodes=1, heldout_episodes=1),
     "default": {},
     "paper": dict(updates=100_000, eval_every=5000),
 }
@@ -132,6 +151,29 @@ def load_data(config: OfflineBaselinesConfig) -> TensorDict:
                                      max_angle_deg=config.max_angle_deg,
                                      cart_range=config.cart_range)
     return mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
+
+
+def normalizes_observations(config: OfflineBaselinesConfig) -> bool:
+    """Whether ``config`` standardises observations (by default TD3+BC only)."""
+    if config.normalize_observations is None:
+        return config.algo == "td3bc"
+    return config.normalize_observations
+
+
+def observation_norm(data: TensorDict) -> ObservationNorm:
+    """``obs -> (obs - mean) / (std + 1e-3)`` with the data's per-dimension mean and std."""
+    observation = data["observation"]  # [n, D]
+    return ObservationNorm(loc=observation.mean(0),
+                           scale=observation.std(0) + NORMALISATION_EPS,
+                           in_keys=["observation"], standard_normal=True)
+
+
+def normalized(data: TensorDict, norm: ObservationNorm) -> TensorDict:
+    """``data`` with ``observation`` and ``("next", "observation")`` standardised by ``norm``."""
+    data = data.clone()
+    norm(data)
+    norm(data["next"])
+    return data
 
 
 def critic(config: OfflineBaselinesConfig, in_keys: list[str], in_features: int) -> ValueOperator:
@@ -148,14 +190,23 @@ def build_loss(config: OfflineBaselinesConfig) -> tuple[LossModule, torch.nn.Mod
                                stochastic=config.algo == "iql")
     q_value = critic(config, ["observation", "action"], obs_dim + 1)
     if config.algo == "ddpg":
-        loss = DDPGLoss(actor, q_value, delay_actor=True, delay_value=True)
+        loss = DDPGLoss(actor, q_value, delay_actor=True, delay_value=True,
+                        loss_function=config.critic_loss)
     elif config.algo == "td3bc":
-        loss = TD3BCLoss(actor, q_value, bounds=(-1.0, 1.0), alpha=config.td3bc_alpha)
+        loss = TD3BCLoss(actor, q_value, bounds=(-1.0, 1.0), alpha=config.td3bc_alpha,
+                         loss_function=config.critic_loss)
     else:
         loss = IQLLoss(actor, q_value, critic(config, ["observation"], obs_dim),
-                       expectile=config.iql_expectile, temperature=config.iql_temperature)
+                       expectile=config.iql_expectile, temperature=config.iql_temperature,
+                       loss_function=config.critic_loss)
     loss.make_value_estimator(gamma=config.gamma)
     return loss, greedy
+
+
+def evaluation_env(env_name: str, norm: ObservationNorm | None) -> EnvBase:
+    """The evaluation environment, standardising observations as the data were."""
+    env = make_env(env_name)
+    return env if norm is None else TransformedEnv(env, norm.clone())
 
 
 def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
@@ -163,6 +214,9 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     data = load_data(config)
+    norm = observation_norm(data) if normalizes_observations(config) else None
+    if norm is not None:
+        data = normalized(data, norm)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]),
                                     batch_size=config.batch_size)
     buffer.extend(data)
@@ -176,16 +230,23 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
     actor_every = config.policy_delay if config.algo == "td3bc" else 1
     update = gradient_step(loss, buffer.sample,
                            [(critic_optimizer, 1), (actor_optimizer, actor_every)],
-                           log_keys=LOG_KEYS[config.algo], after_step=target_updater.step)
+                           log_keys=LOG_KEYS[config.algo], after_step=target_updater.step,
+                           after_step_every=actor_every)
     env_name, max_steps = ((CARTPOLE_ENV, CARTPOLE_STEPS) if config.task == "cartpole"
                            else (MOUNTAINCAR_ENV, MOUNTAINCAR_STEPS))
-    eval_env = make_env(env_name)
+    eval_env = evaluation_env(env_name, norm)
+
+    def evaluate(policy: torch.nn.Module, episodes: int, seed: int) -> torch.Tensor:
+        return evaluate_policy(eval_env, policy, episodes=episodes, max_steps=max_steps,
+                               seed=seed)
+
     train_offline(update, objects={"loss": loss, "actor_optimizer": actor_optimizer,
                                    "critic_optimizer": critic_optimizer},
                   updates=config.updates, eval_every=config.eval_every,
-                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
-                                                   max_steps=max_steps, seed=config.seed),
-                  out=out, run=run, desc=f"{config.algo}_{config.task}")
+                  evaluate=lambda: evaluate(greedy, config.eval_episodes, config.seed),
+                  out=out, run=run, desc=f"{config.algo}_{config.task}",
+                  best_policy=BestPolicy(greedy, lambda best: evaluate(
+                      best, config.heldout_episodes, config.seed + HELDOUT_SEED_OFFSET)))
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[LABELS[config.algo]],
                          title=f"{LABELS[config.algo]} on {config.task}, {data.shape[0]} "
@@ -201,8 +262,9 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     last = metrics.iloc[-1]
     print(f"{LABELS[config.algo]} on {config.task}: return {last['eval/return_mean']:.1f} after "
           f"{int(last['step'])} updates, best during training {last['eval/return_best']:.1f} "
-          f"(mean of {config.eval_episodes} episodes; {last['time/update_s'] * 1e3:.2f} ms per "
-          f"update); outputs in {run.out}")
+          f"(mean of {config.eval_episodes} episodes), the best policy on "
+          f"{config.heldout_episodes} other episodes {last['eval/best_heldout_return_mean']:.1f} "
+          f"({last['time/update_s'] * 1e3:.2f} ms per update); outputs in {run.out}")
     return metrics
 
 

@@ -9,17 +9,17 @@ their targets, updated with ``SoftUpdate``), a ``Collector`` and a uniform
 return at most 1000).
 
 Settings: the first ``init_random_frames`` steps take uniformly random actions, then every
-batch of ``frames_per_batch`` steps is followed by ``updates_per_batch`` gradient updates
-(one per step by default). The policy is NOPG's: one hidden layer of ``hidden`` ReLU units and
-a force ``tanh(f(s))``; TD3 explores with Gaussian noise of std ``exploration_noise`` on it
-and steps its actor every ``policy_delay`` critic updates (target-policy smoothing at
-TorchRL's defaults); SAC's actor is the same network with a second head for the scale of a
-tanh-squashed Gaussian whose mean action ``tanh(loc)`` is evaluated, and learns its entropy
-weight alpha (TorchRL's defaults: alpha 1 at first, target entropy -1). The critics are MLPs
-of ``critic_hidden`` ReLU units on (observation, action). Every ``eval_every`` steps the greedy
-policy is evaluated on ``eval_episodes`` 1000-step episodes from fixed initial states and a
-checkpoint is written (``--resume`` continues from it). A multiple of 1000 for
-``eval_every`` keeps the collector's segments aligned with the episodes.
+batch of ``frames_per_batch`` steps is followed by ``updates_per_batch`` gradient updates (one
+per step by default). The policy is NOPG's: one hidden layer of ``hidden`` ReLU units and a
+force ``tanh(f(s))``; TD3 explores with Gaussian noise of std ``exploration_noise`` on it and
+steps its actor, and with it the target networks, every ``policy_delay`` critic updates
+(target-policy smoothing at TorchRL's defaults); SAC's actor is the same network with a second
+head for the scale of a tanh-squashed Gaussian whose mean action ``tanh(loc)`` is evaluated,
+and learns its entropy weight alpha (TorchRL's defaults: alpha 1 at first, target entropy -1).
+The critics are MLPs of ``critic_hidden`` ReLU units on (observation, action). Every
+``eval_every`` steps the greedy policy is evaluated on ``eval_episodes`` 1000-step episodes
+from fixed initial states and a checkpoint is written (``--resume`` continues from it). A
+multiple of 1000 for ``eval_every`` keeps the collector's segments aligned with the episodes.
 
 Outputs: ``metrics.csv`` (per evaluation: ``eval/return_mean``, ``eval/return_std``, the
 training losses, SAC's alpha and the finished training episodes' return since the last row,
@@ -86,7 +86,8 @@ class OnlineCartpoleConfig(RecipeConfig):
         "l2", "Critic regression loss (the TD3 and SAC papers' l2; TorchRL's default is "
               "smooth_l1).")
     gamma: float = param(0.99, "Discount factor.")
-    tau: float = param(0.005, "Polyak factor of the target networks, after every update.")
+    tau: float = param(0.005, "Polyak factor of the target networks, moved after every "
+                              "update (TD3: after every actor update).")
     exploration_noise: float = param(0.1, "TD3: std of the Gaussian noise on the collected "
                                           "actions (clipped to [-1, 1]).")
     policy_delay: int = param(2, "TD3: critic updates per actor update.")
@@ -132,6 +133,7 @@ class Agent:
     greedy: TensorDictModuleBase
     optimizers: dict[str, torch.optim.Optimizer]
     update: Update  # (sample [batch_size], update number from 1) -> the losses' values
+    target_every: int  # the target networks move on the updates whose number it divides
 
 
 def build_agent(config: OnlineCartpoleConfig, env: EnvBase) -> Agent:
@@ -169,7 +171,8 @@ def _build_td3(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator
             values["loss_actor"] = loss_actor.item()
         return values
 
-    return Agent(loss, TensorDictSequential(actor, noise), actor, optimizers, update)
+    return Agent(loss, TensorDictSequential(actor, noise), actor, optimizers, update,
+                 target_every=config.policy_delay)
 
 
 def _build_sac(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
@@ -200,7 +203,7 @@ def _build_sac(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator
         return {"loss_actor": losses["loss_actor"].item(),
                 "loss_qvalue": losses["loss_qvalue"].item(), "alpha": losses["alpha"].item()}
 
-    return Agent(loss, actor, actor, optimizers, update)
+    return Agent(loss, actor, actor, optimizers, update, target_every=1)
 
 
 def _adam(params: TensorDictBase, config: OnlineCartpoleConfig) -> torch.optim.Adam:
@@ -226,7 +229,8 @@ def train(config: OnlineCartpoleConfig, run: Run) -> pd.DataFrame:
 
     def update(number: int) -> dict[str, float]:
         values = agent.update(buffer.sample(), number)
-        target_updater.step()
+        if number % agent.target_every == 0:
+            target_updater.step()
         return values
 
     train_online(env, agent.policy, buffer, update,
