@@ -48,6 +48,9 @@ def gradient_step(loss: Callable[[TensorDictBase], TensorDictBase],
     actor-critic losses detach the critic inside the actor's loss and the actor inside the
     critic's target, and every optimizer owns its own parameters.
     """
+    if after_step_every < 1:
+        raise ValueError(f"after_step_every must be >= 1, got {after_step_every}")
+
     def update(index: int) -> dict[str, float]:
         result = loss(sample())
         total = sum(value for key, value in result.items() if key.startswith("loss_"))

@@ -4,9 +4,11 @@ the loop's rows, best return and checkpoints."""
 import math
 
 import pandas as pd
+import pytest
 import torch
 from tensordict import TensorDict
 
+from pipeline import offline
 from pipeline.config import Run
 from pipeline.offline import gradient_step, train_offline
 
@@ -59,3 +61,53 @@ def test_train_offline_logs_each_evaluation_and_the_best_so_far(tmp_path):
     assert list(metrics["eval/return_best"]) == [2.0, 2.0, 6.0]
     assert all(math.isfinite(v) and v >= 0 for v in metrics["time/update_s"])
     assert (tmp_path / "checkpoint.pt").exists()
+
+
+def test_gradient_step_calls_the_target_hook_with_the_delayed_optimiser():
+    loss = TwoTermLoss()
+    sgd = torch.optim.SGD([loss.a, loss.b], lr=0.0)
+    hook_calls = []
+    update = gradient_step(loss, lambda: TensorDict({"x": torch.tensor(1.0)}, []), [(sgd, 1)],
+                           after_step=lambda: hook_calls.append(len(hook_calls)),
+                           after_step_every=3)
+    for index in range(7):
+        update(index)
+    assert hook_calls == [0, 1, 2]  # on the updates 0, 3 and 6
+
+
+class Scalar(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.tensor(0.0))
+
+
+def test_the_best_policy_is_kept_and_evaluated_on_its_own_episodes_at_the_end(tmp_path):
+    policy = Scalar()
+    means = iter([1.0, 4.0, 2.0])  # the evaluation after updates 2, 4, 6; the best is at 4
+    heldout_weights = []
+
+    def update(index: int) -> dict[str, float]:
+        with torch.no_grad():
+            policy.w.fill_(float(index + 1))  # after update i the weight is i + 1
+        return {}
+
+    def evaluate_copy(copy: torch.nn.Module) -> torch.Tensor:
+        heldout_weights.append(copy.w.item())
+        return torch.tensor([10.0, 20.0])
+
+    train_offline(update, objects={"policy": policy}, updates=6, eval_every=2,
+                  evaluate=lambda: torch.tensor([next(means)]), out=tmp_path,
+                  run=Run(config=None, preset="smoke", out=tmp_path, resume=False,
+                          overwrite=False, progress=False),
+                  best_policy=offline.BestPolicy(policy, evaluate_copy))
+    metrics = pd.read_csv(tmp_path / "metrics.csv")
+    assert heldout_weights == [4.0]  # the weights after update 4 (index 3), evaluated once
+    assert policy.w.item() == 6.0  # the live policy is left as trained
+    heldout = metrics["eval/best_heldout_return_mean"]
+    assert heldout.isna().tolist() == [True, True, False] and heldout.iloc[-1] == 15.0
+    assert list(metrics["eval/return_best"]) == [1.0, 4.0, 4.0]
+
+
+def test_after_step_every_must_be_positive():
+    with pytest.raises(ValueError, match="after_step_every must be >= 1"):
+        gradient_step(TwoTermLoss(), lambda: None, [], after_step_every=0)

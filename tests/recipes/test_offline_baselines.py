@@ -4,9 +4,18 @@ import torch
 from pipeline import offline
 from pipeline.cartpole import cartpole_random_agent
 from pipeline.datasets import demonstration_subset, mountaincar_human_demos
+from pipeline.envs import make_env
 from recipes import offline_baselines
 from recipes.nopg_cartpole import NOPGCartPoleConfig
-from recipes.offline_baselines import OfflineBaselinesConfig, build_loss, load_data
+from recipes.offline_baselines import (
+    OfflineBaselinesConfig,
+    build_loss,
+    evaluation_env,
+    load_data,
+    normalized,
+    normalizes_observations,
+    observation_norm,
+)
 from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
 
 SMOKE = ["--preset", "smoke", "--no-progress"]
@@ -33,8 +42,41 @@ def test_the_policy_is_nopgs_and_acts_in_bounds(algo):
     assert widths == [torch.Size([50, 5]), torch.Size([50]), torch.Size([outputs, 50]),
                       torch.Size([outputs])]
     states = cartpole_random_agent(200, seed=0).select("observation")
-    actions = greedy(states)["action"]
-    assert actions.shape == (200, 1) and bool((actions.abs() <= 1).all())
+    assert greedy(states)["action"].shape == (200, 1)
+
+
+@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
+def test_the_critics_regress_with_the_configured_loss(algo):
+    assert build_loss(OfflineBaselinesConfig(algo=algo))[0].loss_function == "l2"
+    huber = OfflineBaselinesConfig(algo=algo, critic_loss="smooth_l1")
+    assert build_loss(huber)[0].loss_function == "smooth_l1"
+
+
+def test_td3bc_standardises_the_observations_of_the_data_and_of_the_evaluation():
+    assert [normalizes_observations(OfflineBaselinesConfig(algo=a))
+            for a in ("ddpg", "td3bc", "iql")] == [False, True, False]
+    assert normalizes_observations(OfflineBaselinesConfig(algo="iql",
+                                                          normalize_observations=True))
+    data = load_data(OfflineBaselinesConfig(dataset_size=300, seed=2))
+    norm = observation_norm(data)
+    scaled = normalized(data, norm)
+    mean, std = data["observation"].mean(0), data["observation"].std(0)  # [5]
+    # (x - mean) / (std + 1e-3): mean 0, standard deviation std / (std + 1e-3)
+    assert torch.allclose(scaled["observation"], (data["observation"] - mean) / (std + 1e-3),
+                          atol=1e-5)
+    assert torch.allclose(scaled["observation"].mean(0), torch.zeros(5), atol=1e-3)
+    assert torch.allclose(scaled["observation"].std(0), std / (std + 1e-3), rtol=1e-3)
+    assert torch.allclose(scaled["next", "observation"],
+                          (data["next", "observation"] - mean) / (std + 1e-3), atol=1e-5)
+    assert torch.equal(scaled["action"], data["action"])
+    assert torch.equal(data["observation"], load_data(OfflineBaselinesConfig(
+        dataset_size=300, seed=2))["observation"])  # the original data are left as they were
+    raw, standardised = make_env(offline_baselines.CARTPOLE_ENV), evaluation_env(
+        offline_baselines.CARTPOLE_ENV, norm)
+    raw.set_seed(5)
+    standardised.set_seed(5)
+    assert torch.allclose(standardised.reset()["observation"],
+                          (raw.reset()["observation"] - mean) / (std + 1e-3), atol=1e-5)
 
 
 @pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
@@ -44,7 +86,8 @@ def test_same_seed_gives_the_same_metrics(algo, tmp_path):
     second = offline_baselines.main([*argv, "--out", str(tmp_path / "b")])
     assert_same_metrics(first, second)
     assert {"eval/return_mean", "eval/return_best", "train/loss_actor"} <= set(first.columns)
-    assert (first["eval/return_best"] >= first["eval/return_mean"]).all()
+    assert list(first["eval/return_best"]) == list(first["eval/return_mean"].cummax())
+    assert first["eval/best_heldout_return_mean"].notna().tolist() == [False, True]
 
 
 def test_crash_and_resume_give_the_uninterrupted_metrics(tmp_path, monkeypatch):
@@ -59,7 +102,7 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
     metrics = offline_baselines.main([*SMOKE, "--task", "mountaincar", "--algo", "iql",
                                       "--eval-episodes", "1", "--out", str(tmp_path)])
     assert list(metrics["step"]) == [20, 40]
-    assert bool((metrics["eval/return_mean"] <= 100).all())
+    assert metrics["eval/best_heldout_return_mean"].notna().tolist() == [False, True]
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -3,6 +3,7 @@
 import pytest
 
 from pipeline import online
+from pipeline.envs import make_env
 from recipes import online_cartpole
 from tests.recipes.resume_check import (
     assert_crash_and_resume_match,
@@ -64,3 +65,11 @@ def test_td3_default_preset_balances(tmp_path):
     """
     metrics = online_cartpole.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 950
+
+
+def test_td3_moves_its_target_networks_with_the_delayed_actor_and_sac_after_every_update():
+    env = make_env(online_cartpole.ENV_NAME, seed=0)
+    td3 = online_cartpole.OnlineCartpoleConfig(algo="td3", policy_delay=3)
+    sac = online_cartpole.OnlineCartpoleConfig(algo="sac", policy_delay=3)
+    assert online_cartpole.build_agent(td3, env).target_every == 3
+    assert online_cartpole.build_agent(sac, env).target_every == 1
