@@ -119,14 +119,42 @@ def test_bootstrapped_policy_uses_every_head_and_never_adds_q_e() -> None:
     assert seen == {0, 1, 2, 3}
 
 
+def _action_encodes_head_and_psi(batch: int) -> torch.Tensor:
+    """``[B, M=4, A=6]`` where ``argmax_a Q_i + psi Q_E`` is action ``2 (i - 1) + psi``: head
+    ``i`` (1..3) rates action ``2 (i - 1)`` 2 and ``2 (i - 1) + 1`` 1.5, Q_E adds 1 to the
+    odd actions (so 2 beats 1.5, but 1.5 + 1 beats 2 and every other 0 + 1)."""
+    q = torch.zeros(batch, 4, 6)
+    for head in (1, 2, 3):
+        q[:, head, 2 * (head - 1)] = 2.0
+        q[:, head, 2 * (head - 1) + 1] = 1.5
+    q[:, 0, 1::2] = 1.0
+    return q
+
+
 def test_exploration_policy_state_dict_resumes_the_draws() -> None:
+    """A policy loaded mid-episode keeps the episode's head and psi and draws the next
+    episodes' as the uninterrupted policy does."""
+    batch = 8
     policy = EnsembleExplorationPolicy(exploration_head=True, chi=0.5, seed=3)
-    td = TensorDict({"action_value": _heads_prefer_their_index(5),
-                     "is_init": torch.ones(5, 1, dtype=torch.bool)}, batch_size=[5])
-    policy(td.clone())
+
+    def step(module: EnsembleExplorationPolicy, is_init: list[bool]) -> list[int]:
+        td = TensorDict({"action_value": _action_encodes_head_and_psi(batch),
+                         "is_init": torch.tensor(is_init).reshape(batch, 1)},
+                        batch_size=[batch])
+        return module(td)["action"].argmax(-1).tolist()
+
+    first = step(policy, [True] * batch)  # the episodes' draws: action 2 (head - 1) + psi
+    assert len(set(first)) >= 4  # the draws differ between the copies: the test can tell
+    assert {a % 2 for a in first} == {0, 1}  # psi = 0 and psi = 1 both drawn
     copy = EnsembleExplorationPolicy(exploration_head=True, chi=0.5, seed=99)
     copy.load_state_dict(policy.state_dict())
-    assert torch.equal(copy(td.clone())["action"], policy(td.clone())["action"])
+    # mid-episode (is_init False): the restored head and psi act, as they do uninterrupted
+    assert step(copy, [False] * batch) == step(policy, [False] * batch) == first
+    # half the copies start a new episode: their new draws agree, the others' episodes go on
+    restart = [index % 2 == 0 for index in range(batch)]
+    resumed, uninterrupted = step(copy, restart), step(policy, restart)
+    assert resumed == uninterrupted
+    assert [a for a, new in zip(resumed, restart, strict=True) if not new] == first[1::2]
 
 
 def test_majority_vote_excludes_the_exploration_head() -> None:

@@ -7,6 +7,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal
 
+from modules.kernels import cross_validated_bandwidth
 from modules.nopg import Bandwidths, NOPGLoss
 
 F64 = torch.float64
@@ -228,6 +229,151 @@ def test_stochastic_tends_to_deterministic_as_the_variance_vanishes():
         out_s = loss_s(data)
         torch.testing.assert_close(out_s["return_estimate"], out_d["return_estimate"],
                                    rtol=1e-4, atol=1e-6)
+
+
+class ConstantGaussian(torch.nn.Module):
+    """pi(.|s) = N(loc, std^2) for every state, with parameters loc and log std."""
+
+    def __init__(self, loc: float, std: float) -> None:
+        super().__init__()
+        self.loc = torch.nn.Parameter(torch.tensor([loc], dtype=F64))
+        self.log_std = torch.nn.Parameter(torch.tensor([math.log(std)], dtype=F64))
+
+    def forward(self, obs):
+        n = obs.shape[0]
+        return self.loc.expand(n, 1), self.log_std.exp().expand(n, 1)
+
+
+class FixedNoiseNormal(torch.distributions.Normal):
+    """A Normal whose N reparameterised samples are loc + scale z_k for given z_1..z_N."""
+
+    def __init__(self, loc, scale, noise):
+        super().__init__(loc, scale)
+        self.noise = noise
+
+    def rsample(self, sample_shape=()):
+        assert tuple(sample_shape) == (self.noise.numel(),)
+        return self.loc + self.scale * self.noise.reshape(-1, *[1] * self.loc.ndim)
+
+
+def constant_gaussian_actor(loc, std, distribution_class=IndependentNormal, **kwargs):
+    module = TensorDictModule(ConstantGaussian(loc, std), ["observation"], ["loc", "scale"])
+    return ProbabilisticActor(module, in_keys=["loc", "scale"], out_keys=["action"],
+                              distribution_class=distribution_class,
+                              distribution_kwargs=kwargs or None, return_log_prob=False)
+
+
+ACTIONS_3 = torch.tensor([-0.8, 0.1, 0.9], dtype=F64)
+REWARDS_3 = torch.tensor([1.0, 0.0, 0.5], dtype=F64)
+
+
+def one_state_three_actions(h_a):
+    """Three samples at s = 0 with actions ACTIONS_3, rewards REWARDS_3 and self-loops.
+
+    psi is equal for all samples, so eps(0) only depends on the action kernel; every query
+    (next states and s_0) is 0, so P = gamma 1 eps^T, q = r + gamma / (1 - gamma) (eps^T r) 1,
+    mu = eps / (1 - gamma) and J = eps^T r / (1 - gamma) for every policy parameter.
+    """
+    zeros = torch.zeros(3, 1, dtype=F64)
+    data = transitions(zeros, ACTIONS_3[:, None], zeros, REWARDS_3[:, None])
+    bandwidths = Bandwidths(state=torch.ones(1, dtype=F64), action=torch.tensor([h_a], dtype=F64),
+                            next_state=torch.ones(1, dtype=F64))
+    return data, bandwidths
+
+
+def check_single_state_solution(loss, data, actor, gamma, eps, loc, log_std):
+    """q, mu, J of one_state_three_actions from the hand-computed eps (a function of the
+    leaf tensors loc, log_std), and the gradient of -J from autograd through that formula."""
+    out = loss(data)
+    j = eps @ REWARDS_3 / (1 - gamma)
+    torch.testing.assert_close(out["q"], REWARDS_3 + gamma * j.detach(), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out["mu"], eps.detach() / (1 - gamma), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(out["return_estimate"], j.detach(), rtol=1e-10, atol=1e-12)
+    out["loss_objective"].backward()
+    j.backward()
+    module = actor.module[0].module
+    torch.testing.assert_close(module.loc.grad, -loc.grad.reshape(1), rtol=1e-8, atol=1e-12)
+    torch.testing.assert_close(module.log_std.grad, -log_std.grad.reshape(1), rtol=1e-8,
+                               atol=1e-12)
+
+
+def test_closed_form_responsibilities_integrate_the_action_kernel_against_the_gaussian():
+    # gaussian_closed_form (NOPGLoss doc): E_{a ~ N(mu, s^2)} varphi_i(a) = N(a_i; mu, s^2 + h^2),
+    # then normalised over the samples (psi cancels): eps_i = N(a_i; mu, s^2 + h^2) / sum_j ...
+    gamma, h_a = 0.9, 0.4
+    data, bandwidths = one_state_three_actions(h_a)
+    actor = constant_gaussian_actor(0.2, 0.5)
+    loss = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1, dtype=F64),
+                    bandwidths=bandwidths, gaussian_closed_form=True)
+    loc = torch.tensor(0.2, dtype=F64, requires_grad=True)
+    log_std = torch.tensor(math.log(0.5), dtype=F64, requires_grad=True)
+    variance = (2 * log_std).exp() + h_a**2  # 0.25 + 0.16
+    density = (-(ACTIONS_3 - loc).pow(2) / (2 * variance)).exp() / (2 * math.pi * variance).sqrt()
+    eps = density / density.sum()
+    check_single_state_solution(loss, data, actor, gamma, eps, loc, log_std)
+
+
+def test_monte_carlo_responsibilities_average_the_normalised_weights_over_the_samples():
+    # eq. 5.5: eps_i(s) = E_{a ~ pi(.|s)} [psi_i(s) varphi_i(a) / sum_j psi_j(s) varphi_j(a)],
+    # estimated by the mean over the policy_samples actions a_k = mu + s z_k (z fixed here)
+    gamma, h_a = 0.9, 0.4
+    noise = torch.tensor([-1.3, 0.4, 1.1, 2.0], dtype=F64)
+    data, bandwidths = one_state_three_actions(h_a)
+    actor = constant_gaussian_actor(0.2, 0.5, FixedNoiseNormal, noise=noise)
+    loss = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1, dtype=F64),
+                    bandwidths=bandwidths, policy_samples=4)
+    loc = torch.tensor(0.2, dtype=F64, requires_grad=True)
+    log_std = torch.tensor(math.log(0.5), dtype=F64, requires_grad=True)
+    actions = loc + log_std.exp() * noise  # [4]
+    kernel = (-(actions[:, None] - ACTIONS_3).pow(2) / (2 * h_a**2)).exp()  # [4, 3]
+    eps = (kernel / kernel.sum(1, keepdim=True)).mean(0)
+    check_single_state_solution(loss, data, actor, gamma, eps, loc, log_std)
+
+
+def test_monte_carlo_responsibilities_converge_to_the_integral_of_eq_5_5():
+    loc, std, h_a, n_samples = 0.2, 0.5, 0.4, 2000
+    data, bandwidths = one_state_three_actions(h_a)
+    loss = NOPGLoss(constant_gaussian_actor(loc, std), gamma=0.9,
+                    initial_states=torch.zeros(1, 1, dtype=F64), bandwidths=bandwidths,
+                    policy_samples=n_samples)
+    loss(data)
+    torch.manual_seed(0)
+    estimate = loss._weights_at(torch.zeros(8, 1, dtype=F64))  # [8 queries, 3]: 8 estimates
+    # eq. 5.5's integral over a = loc + std z by a Riemann sum on a fine grid of z (the
+    # integrand is smooth and its Gaussian factor negligible beyond |z| = 12)
+    z = torch.linspace(-12, 12, 4801, dtype=F64)
+    weight = (-z.pow(2) / 2).exp() / math.sqrt(2 * math.pi) * (z[1] - z[0])  # [G]
+    kernel = (-(loc + std * z[:, None] - ACTIONS_3).pow(2) / (2 * h_a**2)).exp()  # [G, 3]
+    ratio = kernel / kernel.sum(1, keepdim=True)  # [G, 3] each in [0, 1]
+    exact = weight @ ratio
+    sd = (weight @ ratio.pow(2) - exact.pow(2)).sqrt()  # of a single sample's ratio
+    assert bool(((estimate - exact).abs() <= 5 * sd / math.sqrt(n_samples)).all())
+
+
+def test_next_state_queries_spread_with_the_next_state_bandwidth_times_its_factor():
+    generator = torch.Generator().manual_seed(22)
+    n, m_samples, factor = 30, 400, torch.tensor([2.0, 0.5], dtype=F64)
+    obs = torch.rand(n, 2, generator=generator, dtype=F64)
+    next_obs = obs * torch.tensor([4.0, 0.25], dtype=F64) + 0.01 * torch.randn(
+        n, 2, generator=generator, dtype=F64)
+    data = transitions(obs, torch.rand(n, 1, generator=generator, dtype=F64), next_obs,
+                       torch.zeros(n, 1, dtype=F64))
+    loss = NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=obs[:2],
+                    next_state_factor=factor.tolist(), next_state_samples=m_samples)
+    loss(data)
+    # select_bandwidths: h_next = CV bandwidth of the next observations times next_state_factor
+    h_next = cross_validated_bandwidth(next_obs) * factor
+    torch.testing.assert_close(loss.prepared_bandwidths.next_state, h_next, rtol=1e-12, atol=0)
+    for other in (cross_validated_bandwidth(obs) * factor, loss.prepared_bandwidths.state,
+                  cross_validated_bandwidth(next_obs)):
+        assert bool(((other / h_next).log().abs() > 0.5).all())  # the data tell them apart
+    # the M samples of phi_i are s'_i + h_next z: per dimension mean 0 and standard deviation
+    # h_next (sampling errors ~ h / sqrt(N) and h / sqrt(2 N) for N = n M draws)
+    offsets = (loss._problem.queries[: n * m_samples].reshape(n, m_samples, 2)
+               - next_obs[:, None]).reshape(-1, 2)
+    draws = offsets.shape[0]
+    assert bool((offsets.mean(0).abs() < 5 * h_next / math.sqrt(draws)).all())
+    assert bool(((offsets.std(0) / h_next - 1).abs() < 5 / math.sqrt(2 * draws)).all())
 
 
 def test_sparse_backend_agrees_with_the_exact_one():

@@ -185,4 +185,7 @@ def test_bonus_agrees_with_a_50_digit_reference_in_every_regime(spread: float) -
     log_mean_exp = (sum((Decimal(v) - mean).exp() for v in next_values.tolist())
                     / len(heads)).ln()
     bonus = optimistic_bonus(next_values, 1.0, 1.0).item()
-    assert bonus == pytest.approx(float(log_mean_exp), rel=1e-10)
+    # relative only (abs=0): the bonus is ~2e-15 at spread 1e-7 and ~2e-7 near 1e-3, below
+    # pytest's default abs=1e-12 or within it of a wrong series term (a fourth-cumulant
+    # error of m2^2 / 24 is ~7e-15, relative 3.5e-8, at spread 0.99e-3); achieved <= 4e-14
+    assert bonus == pytest.approx(float(log_mean_exp), rel=1e-10, abs=0)

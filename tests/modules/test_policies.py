@@ -1,3 +1,5 @@
+import math
+
 import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
@@ -6,12 +8,17 @@ from modules.policies import TanhPolicy, nopg_actor
 
 
 def test_deterministic_policy_is_max_action_times_tanh_of_the_network():
-    torch.manual_seed(0)
-    policy = TanhPolicy(obs_dim=2, act_dim=1, hidden=5, max_action=3.0, stochastic=False)
-    obs = 10 * torch.randn(64, 2)
-    expected = 3.0 * torch.tanh(policy.net(obs))
+    policy = TanhPolicy(obs_dim=1, act_dim=1, hidden=2, max_action=3.0, stochastic=False)
+    hidden, output = policy.net[0], policy.net[2]
+    with torch.no_grad():  # f(s) = relu(s) + 2 relu(-s) - 0.5
+        hidden.weight.copy_(torch.tensor([[1.0], [-1.0]]))
+        hidden.bias.zero_()
+        output.weight.copy_(torch.tensor([[1.0, 2.0]]))
+        output.bias.fill_(-0.5)
+    obs = torch.tensor([[2.0], [-1.0], [0.25], [-10.0]])  # f = 1.5, 1.5, -0.25, 19.5
+    expected = torch.tensor([[3 * math.tanh(1.5)], [3 * math.tanh(1.5)],
+                             [3 * math.tanh(-0.25)], [3 * math.tanh(19.5)]])
     torch.testing.assert_close(policy(obs), expected)
-    assert policy(obs).abs().max() <= 3.0
 
 
 def test_stochastic_policy_has_a_sigmoid_scale_per_action_dimension():

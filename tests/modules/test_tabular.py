@@ -7,7 +7,6 @@ import math
 import pytest
 import torch
 
-from modules.odqn import exploration_target
 from modules.tabular import (
     OptimisticQLearning,
     QLearning,
@@ -46,26 +45,50 @@ def test_bootstrapped_tables_each_follow_their_own_target() -> None:
     assert agent.tables[0, :, 0, 0].tolist() == [1.0 + 0.5 * 5.0, 1.0 + 0.5 * 4.0]
 
 
+def _oql_tables() -> torch.Tensor:
+    """``[1, M=3, S=2, A=2]``: Q_E (table 0) and ordinary heads 1, 2 whose maxima at state 1
+    differ (1 and 4), so the mean over the heads (eq. 7.9) is not their max."""
+    q_e = [[0.8, 0.0], [0.5, 0.0]]
+    head_1 = [[1.0, 2.0], [0.0, 1.0]]  # max at state 1: 1
+    head_2 = [[3.0, -1.0], [4.0, 2.0]]  # max at state 1: 4
+    return t([[q_e, head_1, head_2]])
+
+
 def test_oql_update_hand_computed() -> None:
-    # table 0 is Q_E; ordinary heads 1 and 2
-    q_e = [[0.0, 0.0], [0.5, 0.0]]
-    head_1 = [[1.0, 2.0], [0.0, 1.0]]
-    head_2 = [[3.0, -1.0], [1.0, 0.0]]
-    tables = t([[q_e, head_1, head_2]])  # [1, 3, S=2, A=2]
-    agent = OptimisticQLearning(tables.clone(), eta=1.0, lr=0.25, gamma=1.0 - 1e-12,
+    tables = _oql_tables()
+    agent = OptimisticQLearning(tables.clone(), eta=1.0, lr=0.5, gamma=0.5,
                                 generator=torch.Generator().manual_seed(0))
-    gamma = agent.gamma
     agent.update(one(0), one(0), t([2.0]), one(1), torch.tensor([False]))
-    unbiased = 2.0 + gamma * (1.0 + 1.0) / 2  # r + gamma mean_k max_a Q~_k(s')
-    assert agent.tables[0, 1, 0, 0].item() == pytest.approx(0.75 * 1.0 + 0.25 * unbiased,
-                                                            abs=1e-13)
-    assert agent.tables[0, 2, 0, 0].item() == pytest.approx(0.75 * 3.0 + 0.25 * unbiased,
-                                                            abs=1e-13)
-    # w = (max(0.5, 1), max(1.5, 0)) = (1, 1.5), v = (1, 1)
-    bonus = math.log((math.exp(gamma * 1.0) + math.exp(gamma * 1.5)) / 2) - gamma * 1.0
-    assert agent.tables[0, 0, 0, 0].item() == pytest.approx(0.25 * bonus, abs=1e-12)
-    expected = exploration_target(tables[:, 1:, 1], tables[:, 0, 1], gamma, 1.0)
-    assert agent.tables[0, 0, 0, 0].item() == pytest.approx(0.25 * expected.item(), abs=1e-15)
+    # ordinary target r + gamma mean_k max_a Q~_k(1, a) = 2 + 0.5 * (1 + 4) / 2 = 3.25
+    # (the max over the heads would give 2 + 0.5 * 4 = 4)
+    assert agent.tables[0, 1, 0, 0].item() == pytest.approx(0.5 * 1.0 + 0.5 * 3.25, abs=1e-15)
+    assert agent.tables[0, 2, 0, 0].item() == pytest.approx(0.5 * 3.0 + 0.5 * 3.25, abs=1e-15)
+    # Q_E target (Definition 14, j = 1, without r_t): w = (max(0 + 0.5, 1 + 0),
+    # max(4 + 0.5, 2 + 0)) = (1, 4.5), v = (1, 4): (1 / eta) log mean_j exp(eta gamma w_j)
+    # - gamma mean_j v_j = log((e^0.5 + e^2.25) / 2) - 0.5 * 2.5 = 0.46708
+    q_e_target = math.log((math.exp(0.5) + math.exp(2.25)) / 2) - 1.25
+    assert agent.tables[0, 0, 0, 0].item() == pytest.approx(0.5 * 0.8 + 0.5 * q_e_target,
+                                                            abs=1e-14)
+    untouched = torch.ones(2, 2, dtype=torch.bool)
+    untouched[0, 0] = False
+    assert torch.equal(agent.tables[0][:, untouched], tables[0][:, untouched])
+
+
+def test_oql_terminal_transition_bootstraps_neither_target() -> None:
+    # run 0 terminates, run 1 does not; both runs hold the same tables and transition
+    tables = _oql_tables().expand(2, -1, -1, -1).clone()
+    agent = OptimisticQLearning(tables.clone(), eta=1.0, lr=0.5, gamma=0.5,
+                                generator=torch.Generator().manual_seed(0))
+    agent.update(torch.tensor([0, 0]), torch.tensor([0, 0]), t([2.0, 2.0]),
+                 torch.tensor([1, 1]), torch.tensor([True, False]))
+    # terminated: the discount is 0, so the ordinary target is r = 2 and Q_E's target is
+    # 0 * (mean w - mean v) + U(0 * w) = 0 (with gamma = 0.5 it would be 0.46708, above)
+    assert agent.tables[0, :, 0, 0].tolist() == [0.5 * 0.8 + 0.5 * 0.0,
+                                                 0.5 * 1.0 + 0.5 * 2.0, 0.5 * 3.0 + 0.5 * 2.0]
+    q_e_target = math.log((math.exp(0.5) + math.exp(2.25)) / 2) - 1.25  # as above
+    torch.testing.assert_close(agent.tables[1, :, 0, 0],
+                               t([0.5 * 0.8 + 0.5 * q_e_target, 0.5 + 0.5 * 3.25,
+                                  1.5 + 0.5 * 3.25]), rtol=0, atol=1e-14)
 
 
 @pytest.mark.parametrize("order", [2, 3])
@@ -144,10 +167,17 @@ def test_heads_act_per_episode_and_oql_acts_optimistically() -> None:
 def test_majority_vote_of_the_ordinary_heads() -> None:
     q = t([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 3.0, 0.0]]])  # heads vote 0, 1, 1
     assert majority_vote(q, torch.Generator().manual_seed(0)).tolist() == [1]
-    agent = optimistic_q_learning(1, 3, num_tables=4, seed=0)
-    agent.tables[0, 0, 0] = t([0.0, 0.0, 100.0])  # Q_E does not vote
-    agent.tables[0, 1:, 0] = q[0]
-    assert agent.greedy_action(torch.tensor([0])).tolist() == [1]
+    # 32 runs, all with the same tables: 32 independent tie draws per call
+    agent = optimistic_q_learning(1, 3, num_tables=4, runs=32, seed=0)
+    agent.tables[:, 1, 0] = t([1.0, 0.0, 0.0])  # votes 0
+    agent.tables[:, 2, 0] = t([2.0, 0.0, 1.0])  # votes 0
+    agent.tables[:, 3, 0] = t([0.0, 3.0, 0.0])  # votes 1
+    agent.tables[:, 0, 0] = t([0.0, 100.0, 0.0])  # Q_E, not a voter: it would vote 1
+    # without Q_E: action 0 wins 2 votes to 1 (no tie, every draw gives 0). Q_E voting
+    # would tie actions 0 and 1 at 2 votes, drawn at random (each of the 5 * 32 draws is 1
+    # with probability 1/2); the heads voting with Q~_k + Q_E would all pick action 1
+    for _ in range(5):
+        assert agent.greedy_action(torch.zeros(32, dtype=torch.long)).tolist() == [0] * 32
 
 
 def test_greedy_evaluation_leaves_the_learning_draws_alone() -> None:

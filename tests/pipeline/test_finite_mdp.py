@@ -106,22 +106,37 @@ def test_tables_are_read_only_copies() -> None:
 
 
 def test_batched_copies_step_and_reset_independently() -> None:
-    env = taxi_env(slip=0.0, batch_size=3, seed=0)
+    env = taxi_env(slip=0.0, max_steps=12, batch_size=3, seed=0)
     td = env.reset()
     assert td["observation"].tolist() == [taxi_state(0, 0, NO_FLAGS)] * 3
-    direct = _taxi_route("DDRRRRRUUR")  # S to G without flags: 10 steps
-    ends = []
+    # copy 0: S to G without flags in 10 steps (terminates), then, restarted at S, down twice;
+    # copy 1: down twice, away from S, bumps into the left edge 8 times, then right twice
+    # to (2, 2) (restarted at S, it would bump twice into the wall at (0, 1) and stay at S);
+    # copy 2: down once, 9 bumps, then down and right to (2, 1) (restarted at S: down to
+    # (1, 0), then into the wall at (1, 1)).
+    # Copies 1 and 2 reach max_steps = 12 at the last step (truncated) only if no reset
+    # restarted their step counts; copy 0's count restarted at its reset (2 steps by then).
+    routes = ["DDRRRRRUUR" + "DD", "DD" + "L" * 8 + "RR", "D" + "L" * 9 + "DR"]
+    cells = [  # hand-traced next cells of each copy, step by step
+        [(1, 0), (2, 0), (2, 1), (2, 2), (2, 3), (2, 4), (2, 5), (1, 5), (0, 5), (0, 6),
+         (1, 0), (2, 0)],
+        [(1, 0)] + [(2, 0)] * 9 + [(2, 1), (2, 2)],
+        [(1, 0)] * 10 + [(2, 0), (2, 1)],
+    ]
+    start = taxi_state(0, 0, NO_FLAGS)
     for step in range(12):
-        # copy 0 drives to the goal and on after its reset; copy 1 bumps into the grid's
-        # edge at S; copy 2 drives to the goal, then bumps into the edge at S
-        actions = [direct[step % 10], LEFT, direct[step] if step < 10 else UP]
-        td["action"] = torch.tensor(actions)
+        td["action"] = torch.tensor([TAXI_ACTIONS[route[step]] for route in routes])
         stepped, td = env.step_and_maybe_reset(td)
-        ends.append(stepped["next", "terminated"].squeeze(-1).tolist())
-    assert ends[9] == [True, False, True]
-    assert not any(any(row) for index, row in enumerate(ends) if index != 9)
-    start, two_down = taxi_state(0, 0, NO_FLAGS), taxi_state(2, 0, NO_FLAGS)
-    assert td["observation"].tolist() == [two_down, start, start]
+        expected_next = [taxi_state(*copy[step], NO_FLAGS) for copy in cells]
+        assert stepped["next", "observation"].tolist() == expected_next, step
+        terminated = stepped["next", "terminated"].squeeze(-1).tolist()
+        truncated = stepped["next", "truncated"].squeeze(-1).tolist()
+        assert terminated == ([True, False, False] if step == 9 else [False] * 3), step
+        assert truncated == ([False, True, True] if step == 11 else [False] * 3), step
+        if step == 9:  # only copy 0 restarts; copies 1 and 2 stay where they are
+            assert td["observation"].tolist() == [start] + expected_next[1:]
+    # after the last step copies 1 and 2 restart at S, copy 0 stays two cells down
+    assert td["observation"].tolist() == [taxi_state(2, 0, NO_FLAGS), start, start]
 
 
 def test_batched_copies_are_independent_draws() -> None:

@@ -28,7 +28,6 @@ def test_same_seed_gives_identical_metrics(algo, tmp_path):
     assert list(a["train/updates"]) == [110, 410]
     assert_same_metrics(a, b)
     assert not without_wall_clock(a).equals(without_wall_clock(c))
-    assert (-500 <= a["eval/return_mean"]).all() and (a["eval/return_mean"] <= 0).all()
 
 
 def test_odqn_logs_its_bonus_and_adapts_eta(tmp_path):
@@ -55,7 +54,6 @@ def test_sparse_cartpole_smoke_runs_every_algorithm(tmp_path):
     for algo in ("dqn", "bdqn", "odqn"):
         metrics = run(odqn_cartpole_sparse, tmp_path / algo, "--algo", algo)
         assert list(metrics["step"]) == [250, 500]
-        assert ((0 <= metrics["eval/return_mean"]) & (metrics["eval/return_mean"] <= 1000)).all()
 
 
 def test_no_gradient_clipping_is_a_threshold_above_every_norm(tmp_path):

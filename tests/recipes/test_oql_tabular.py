@@ -104,15 +104,21 @@ def test_an_algorithm_run_alone_repeats_its_runs_among_the_others(tmp_path) -> N
                                   pd.read_csv(tmp_path / "oql" / "first_max_reward.csv"))
 
 
-def test_oql_finds_the_far_reward_of_a_short_chain(tmp_path) -> None:
-    # 4-chain (start s2, reward 1 two moves right), 32 runs, 2000 steps: measured OQL 32 and
-    # QL 26 runs that found it (BQL 32). The ensemble, not the exploration head, makes the
-    # difference here: OQL with eta = 1e-6 (no bonus) also finds it in 32 runs.
+def test_oql_finds_the_far_reward_of_a_short_chain_and_learns_to_go_there(tmp_path) -> None:
+    # 4-chain (start s2, reward 1 two moves right), 32 runs, 2000 steps. Finding the reward is
+    # easy (a uniform random walk finds it in 3 of 4 episodes); what is tested is that every OQL
+    # run finds it and that the greedy policies learned go there. Going right from s2 returns
+    # 12 (s4 reached at step 2 of 13), going left 13 / 1000. Measured: OQL found it in 32 runs,
+    # greedy return 8.81 (mean over runs); QL 26 runs, 7.13. The ensemble, not the
+    # exploration head, makes the difference here: OQL with eta = 1e-6 (no bonus) also finds it
+    # in 32 runs.
     metrics = run_recipe(tmp_path, "--chain-length", "4", "--seeds", "32", "--steps", "2000",
                          "--eval-every", "2000", "--algos", "ql", "oql")
     final = metrics.iloc[-1]
-    assert final["train/oql/found_max"] >= 0.9
+    assert final["train/oql/found_max"] == 1.0
     assert final["train/oql/found_max"] > final["train/ql/found_max"]
+    assert final["eval/oql/return_mean"] >= 0.6 * 12
+    assert final["eval/oql/return_mean"] > final["eval/ql/return_mean"]
 
 
 def test_config_errors_name_the_problem(tmp_path) -> None:
