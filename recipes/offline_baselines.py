@@ -106,8 +106,8 @@ class OfflineBaselinesConfig(RecipeConfig):
         None, "Standardise observations by the data's mean and std (+1e-3), in the data and "
               "at evaluation (None: for td3bc only, as its paper does).")
     critic_loss: Literal["l2", "smooth_l1"] = param(
-        "l2", "Regression loss of the critics and IQL's value (the papers' l2; TorchRL's "
-              "TD3+BC and IQL default to smooth_l1).")
+        "l2", "Regression loss of the Q critics (the papers' l2; TorchRL's TD3+BC and IQL "
+              "default to smooth_l1; IQL's value function keeps its expectile loss).")
     iql_expectile: float = param(0.7, "IQL: expectile of the value function.")
     iql_temperature: float = param(3.0, "IQL: inverse temperature of the advantage weights.")
     eval_episodes: int = param(5, "Greedy evaluation episodes.")
