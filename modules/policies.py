@@ -43,5 +43,17 @@ def nopg_actor(obs_dim: int, act_dim: int, *, hidden: int, max_action: float,
     params = TensorDictModule(policy, ["observation"], ["loc", "scale"])
     actor = ProbabilisticActor(params, in_keys=["loc", "scale"], out_keys=["action"],
                                distribution_class=IndependentNormal)
-    mean = TensorDictModule(lambda obs: policy(obs)[0], ["observation"], ["action"])
+    mean = TensorDictModule(MeanAction(policy), ["observation"], ["action"])
     return actor, mean
+
+
+class MeanAction(torch.nn.Module):
+    """The mean action ``a_max tanh(f(s))`` of a stochastic :class:`TanhPolicy`, with the
+    policy as a submodule, so that its weights are in ``state_dict`` and copies."""
+
+    def __init__(self, policy: TanhPolicy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.policy(observation)[0]

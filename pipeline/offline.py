@@ -96,6 +96,9 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
     best policy's mean return on episodes of its own (:class:`BestPolicy`).
     """
     if best_policy is not None:
+        if not best_policy.policy.state_dict():
+            raise ValueError("best_policy.policy has an empty state_dict: its weights would "
+                             "not be copied (register the network as a submodule)")
         best_copy = copy.deepcopy(best_policy.policy)
         objects = {**objects, "best_policy": best_copy}
     counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0, "best_return": -math.inf}

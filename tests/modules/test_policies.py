@@ -1,3 +1,4 @@
+import copy
 import math
 
 import torch
@@ -41,3 +42,18 @@ def test_nopg_actor_pairs_a_stochastic_actor_with_its_mean():
     assert hasattr(actor, "get_dist") and not hasattr(greedy, "get_dist")
     deterministic, same = nopg_actor(2, 1, hidden=6, max_action=2.0, stochastic=False)
     assert deterministic is same
+
+
+def test_the_mean_of_a_stochastic_actor_copies_with_its_weights():
+    torch.manual_seed(3)
+    actor, greedy = nopg_actor(2, 1, hidden=4, max_action=1.0, stochastic=True)
+    td = TensorDict({"observation": torch.randn(6, 2)}, [6])
+    before = greedy(td.clone())["action"]
+    frozen = copy.deepcopy(greedy)
+    with torch.no_grad():
+        for parameter in actor.parameters():
+            parameter.add_(1.0)
+    assert not torch.equal(greedy(td.clone())["action"], before)  # the mean follows the actor
+    torch.testing.assert_close(frozen(td.clone())["action"], before)  # the copy does not
+    frozen.load_state_dict(greedy.state_dict())
+    torch.testing.assert_close(frozen(td.clone())["action"], greedy(td.clone())["action"])

@@ -111,3 +111,13 @@ def test_the_best_policy_is_kept_and_evaluated_on_its_own_episodes_at_the_end(tm
 def test_after_step_every_must_be_positive():
     with pytest.raises(ValueError, match="after_step_every must be >= 1"):
         gradient_step(TwoTermLoss(), lambda: None, [], after_step_every=0)
+
+
+def test_a_best_policy_without_weights_in_its_state_dict_is_refused(tmp_path):
+    weightless = torch.nn.Module()  # e.g. a lambda around a network that is not a submodule
+    with pytest.raises(ValueError, match="empty state_dict"):
+        train_offline(lambda index: {}, objects={}, updates=2, eval_every=1,
+                      evaluate=lambda: torch.zeros(1), out=tmp_path,
+                      run=Run(config=None, preset="smoke", out=tmp_path, resume=False,
+                              overwrite=False, progress=False),
+                      best_policy=offline.BestPolicy(weightless, lambda copy: torch.zeros(1)))
