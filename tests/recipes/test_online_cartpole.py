@@ -60,8 +60,8 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
 def test_td3_default_preset_balances(tmp_path):
     """TD3, the default preset (50k environment steps, about 12 minutes here), seed 0.
 
-    Measured: final greedy return 996.0 (at steps 5k, 10k, ..., 50k: 141.6, 201.8, 544.5,
-    442.1, 944.2, 984.9, 998.4, 998.0, 988.7, 996.0; uniformly random forces score about 330).
+    Measured: final greedy return 999.3 (at steps 5k, 10k, ..., 50k: 141.6, 234.0, 466.5,
+    506.3, 559.4, 573.0, 680.0, 779.7, 972.7, 999.3; uniformly random forces score about 330).
     """
     metrics = online_cartpole.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 950
