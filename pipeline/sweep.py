@@ -22,7 +22,8 @@ Outputs of :func:`aggregate`, all in ``OUT``:
   for one seed) and ``ci95_*`` the bounds of the 95% Student-t interval of the mean. To get
   a curve, filter by variant and metric.
 * ``final.csv``, the same columns with one row per (variant, metric): its last step.
-* one ``eval_*.png`` per ``eval/...`` metric, comparing the variants' learning curves.
+* one ``eval_*.png`` per ``eval/...`` metric, comparing the variants' learning curves (the
+  legend names the ``FIELD=VALUE`` items in which they differ, the title those they share).
 
 CLI::
 
@@ -481,8 +482,28 @@ def _plot_eval_metrics(runs: dict[tuple[str, int], pd.DataFrame], out_dir: Path)
         for (variant, _), frame in runs.items():
             if metric in frame.columns and frame[metric].notna().any():
                 groups.setdefault(variant, []).append(frame.reset_index())
+        labels, common = variant_labels(list(groups))
+        title = f"{metric} ({', '.join(common)})" if common else metric
         png = out_dir / (re.sub(r"[^A-Za-z0-9_.-]", "_", metric) + ".png")
-        plot_learning_curves(list(groups.values()), metric, out_png=png, labels=list(groups))
+        plot_learning_curves(list(groups.values()), metric, out_png=png, labels=labels,
+                             title=title)
+
+
+def variant_labels(names: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Short legend labels for variant names like ``algo=td3bc,lr=0.001``.
+
+    Returns each name without the ``FIELD=VALUE`` items that every name holds, and those
+    common items (in the first name's order), so a figure's legend shows what differs and
+    its title what is shared. A name left without items keeps its full form, as does a lone
+    variant (nothing is common to take out of one curve's label).
+    """
+    items = [name.split(",") for name in names]
+    if len(items) < 2:
+        return list(names), []
+    common = [item for item in items[0] if all(item in other for other in items[1:])]
+    labels = [",".join(i for i in parts if i not in common) or name
+              for parts, name in zip(items, names, strict=True)]
+    return labels, common
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ from pipeline.sweep import (
     run_command,
     run_sweep,
     sweep_commands,
+    variant_labels,
 )
 from tests.pipeline.fake_recipe import STEPS, fake_metrics
 
@@ -374,3 +375,14 @@ def test_each_run_gets_its_share_of_threads(tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "5")  # the user's choice wins
     assert run_command(tmp_path / "b", argv, threads=3) == 0
     assert (tmp_path / "b" / "log.txt").read_text().strip() == "5"
+
+
+def test_variant_labels_keep_what_differs_and_return_what_is_shared():
+    names = ["task=mc,algo=td3bc,loss=l2,norm=false", "task=mc,algo=td3bc,loss=l2,norm=true",
+             "task=mc,algo=td3bc,loss=huber,norm=false"]
+    assert variant_labels(names) == (["loss=l2,norm=false", "loss=l2,norm=true",
+                                      "loss=huber,norm=false"], ["task=mc", "algo=td3bc"])
+    # a name made only of shared items keeps its full form; one variant is left alone
+    assert variant_labels(["lr=0.1", "lr=0.1,batch=64"]) == (["lr=0.1", "batch=64"], ["lr=0.1"])
+    assert variant_labels(["lr=0.1,batch=64"]) == (["lr=0.1,batch=64"], [])
+    assert variant_labels(["default", "lr=0.1"]) == (["default", "lr=0.1"], [])
