@@ -11,7 +11,10 @@ of ``gym:MountainCarContinuous-v0`` from its own initial-state distribution, aga
 demonstrator's (mean 82.4, best 90.9 over the ten demonstrations). NOPG optimises the
 reward stored with the demonstrations, Gymnasium's; section 5.3.4 says the thesis gave every
 step a reward of -1 instead, which ``--training-reward time`` does (no better on the 4 pairs
-tried: ``results/nopg_mountaincar_2demos_probes.csv``).
+tried: ``results/nopg_mountaincar_2demos_probes.csv``). The policy reads raw observations, as
+in the thesis; ``--normalize-policy-input true`` standardises them (velocity's scale is about
+1/14 of position's), which raises NOPG's estimate on all 10 pairs of 2 demonstrations and
+lowers the return on 6 (same file).
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
 ``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``: a demonstration
@@ -72,6 +75,9 @@ class NOPGMountainCarConfig(RecipeConfig):
     updates: int = param(1500, "Policy updates (Table B.6).")
     lr: float = param(1e-2, "Adam learning rate.")
     hidden: int = param(50, "ReLU units of the policy's hidden layer.")
+    normalize_policy_input: bool = param(
+        False, "Standardise the policy's input by the demonstrations' mean and std (the "
+               "thesis's policy reads raw observations; NOPG's kernels read them raw either way).")
     state_factor: tuple[float, ...] = param((1.0, 1.0), "Factors of the cross-validated "
                                             "(position, velocity) bandwidths (Table B.6).")
     action_factor: float = param(50.0, "Factor of the cross-validated action bandwidth "
@@ -151,8 +157,12 @@ def train(config: NOPGMountainCarConfig,
     seed_everything(config.seed)
     demos = seed_demonstrations(config)
     data = with_training_reward(demos, config.training_reward)
+    observation = demos["observation"]  # [n, 2]
+    loc, scale = ((observation.mean(0), observation.std(0)) if config.normalize_policy_input
+                  else (None, None))
     actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
-                               stochastic=config.policy == "stochastic")
+                               stochastic=config.policy == "stochastic",
+                               observation_loc=loc, observation_scale=scale)
     loss = make_loss(config, actor)
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)

@@ -53,7 +53,7 @@ import pandas as pd
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvBase, ObservationNorm, TransformedEnv
+from torchrl.envs import EnvBase, ObservationNorm
 from torchrl.modules import MLP, ValueOperator
 from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 
@@ -206,7 +206,9 @@ def build_loss(config: OfflineBaselinesConfig) -> tuple[LossModule, torch.nn.Mod
 def evaluation_env(env_name: str, norm: ObservationNorm | None) -> EnvBase:
     """The evaluation environment, standardising observations as the data were."""
     env = make_env(env_name)
-    return env if norm is None else TransformedEnv(env, norm.clone())
+    if norm is not None:
+        env.append_transform(norm.clone())
+    return env
 
 
 def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:

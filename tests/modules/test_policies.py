@@ -1,6 +1,7 @@
 import copy
 import math
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
@@ -57,3 +58,31 @@ def test_the_mean_of_a_stochastic_actor_copies_with_its_weights():
     torch.testing.assert_close(frozen(td.clone())["action"], before)  # the copy does not
     frozen.load_state_dict(greedy.state_dict())
     torch.testing.assert_close(frozen(td.clone())["action"], greedy(td.clone())["action"])
+
+
+def test_a_standardised_policy_is_the_raw_policy_of_the_standardised_observation():
+    torch.manual_seed(4)
+    loc, scale = torch.tensor([-0.5, 0.002]), torch.tensor([0.4, 0.03])
+    raw = TanhPolicy(obs_dim=2, act_dim=1, hidden=5, max_action=1.0, stochastic=True)
+    standardised = TanhPolicy(obs_dim=2, act_dim=1, hidden=5, max_action=1.0, stochastic=True,
+                              observation_loc=loc, observation_scale=scale)
+    standardised.net.load_state_dict(raw.net.state_dict())
+    obs = torch.tensor([[-0.5, 0.002], [-0.1, 0.032], [-0.9, -0.028]])
+    z = torch.tensor([[0.0, 0.0], [1.0, 1.0], [-1.0, -1.0]])  # (obs - loc) / scale
+    for got, want in zip(standardised(obs), raw(z), strict=True):
+        torch.testing.assert_close(got, want)
+    # the statistics are buffers: in state_dict, absent from a raw policy's
+    assert {"observation_loc", "observation_scale"} <= set(standardised.state_dict())
+    assert set(raw.state_dict()) == {"net.0.weight", "net.0.bias", "net.2.weight", "net.2.bias"}
+
+
+@pytest.mark.parametrize(("loc", "scale", "message"), [
+    (torch.zeros(2), None, "both"),
+    (torch.zeros(3), torch.ones(3), "shape"),
+    (torch.zeros(2), torch.tensor([1.0, 0.0]), "> 0"),
+    (torch.tensor([0.0, float("nan")]), torch.ones(2), "finite"),
+])
+def test_bad_standardisation_statistics_are_refused(loc, scale, message):
+    with pytest.raises(ValueError, match=message):
+        nopg_actor(2, 1, hidden=3, max_action=1.0, stochastic=False,
+                   observation_loc=loc, observation_scale=scale)

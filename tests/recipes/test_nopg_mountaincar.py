@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from pipeline import offline
+from pipeline.config import parse_cli
 from pipeline.datasets import mountaincar_human_demos
 from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
@@ -43,6 +44,20 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     a = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "a")])
     b = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "b")])
     assert_same_metrics(a, b)
+
+
+def test_the_policy_input_is_standardised_by_the_demonstrations_only_when_asked(tmp_path):
+    config = nopg_mountaincar.NOPGMountainCarConfig
+    argv = [*SMOKE, "--seed", "2", "--updates", "10", "--eval-every", "10"]
+    run = parse_cli(config, nopg_mountaincar.PRESETS, [*argv, "--out", str(tmp_path / "raw")])
+    _, raw = nopg_mountaincar.train(run.config, run)
+    assert raw.module.observation_loc is None
+    run = parse_cli(config, nopg_mountaincar.PRESETS,
+                    [*argv, "--normalize-policy-input", "true", "--out", str(tmp_path / "std")])
+    _, standardised = nopg_mountaincar.train(run.config, run)
+    observation = nopg_mountaincar.seed_demonstrations(run.config)["observation"]
+    torch.testing.assert_close(standardised.module.observation_loc, observation.mean(0))
+    torch.testing.assert_close(standardised.module.observation_scale, observation.std(0))
 
 
 @pytest.mark.parametrize("backend", ["dense", "sparse"])
