@@ -16,8 +16,9 @@ with the environment:
   (``eval/best_heldout_return_mean``, in the last row; for every algorithm).
 - ``td3bc``: ``TD3BCLoss`` (Fujimoto & Gu, 2021): TD3 with twin critics, target-policy noise
   and a delayed actor whose loss adds ``(a - a_data)^2`` with weight ``alpha`` normalised
-  by the critic's scale; the target networks move with the delayed actor, and observations
-  are standardised by the data's mean and standard deviation (+1e-3), as in the paper.
+  by the critic's scale; the target networks move with the delayed actor (``target_every``
+  moves them on another schedule), and observations are standardised by the data's mean
+  and standard deviation (+1e-3), as in the paper.
 - ``iql``: ``IQLLoss`` (Kostrikov et al., 2022): an expectile value function, twin critics
   bootstrapped from it, and advantage-weighted regression of the actor on the data. Left
   out from the paper's locomotion settings: its reward normalisation and the cosine schedule
@@ -101,6 +102,9 @@ class OfflineBaselinesConfig(RecipeConfig):
     gamma: float = param(0.99, "Discount factor.")
     tau: float = param(0.005, "Soft target-update rate.")
     policy_delay: int = param(2, "TD3+BC: critic updates per actor update.")
+    target_every: int | None = param(None, "Updates between soft target updates (None: with "
+                                           "the actor, every policy_delay-th update for "
+                                           "td3bc, every update otherwise).")
     td3bc_alpha: float = param(2.5, "TD3+BC: weight of the Q term against behaviour cloning.")
     normalize_observations: bool | None = param(
         None, "Standardise observations by the data's mean and std (+1e-3), in the data and "
@@ -129,6 +133,8 @@ class OfflineBaselinesConfig(RecipeConfig):
         require(self.actor_lr > 0 and self.critic_lr > 0, "learning rates must be > 0")
         require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
         require(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau}")
+        require(self.target_every is None or self.target_every >= 1,
+                f"target_every must be None or >= 1, got {self.target_every}")
         require(self.td3bc_alpha > 0, f"td3bc_alpha must be > 0, got {self.td3bc_alpha}")
         require(0 < self.iql_expectile < 1,
                 f"iql_expectile must be in (0, 1), got {self.iql_expectile}")
@@ -203,6 +209,16 @@ def build_loss(config: OfflineBaselinesConfig) -> tuple[LossModule, torch.nn.Mod
     return loss, greedy
 
 
+def actor_interval(config: OfflineBaselinesConfig) -> int:
+    """Updates between actor steps: TD3+BC's ``policy_delay``, 1 for DDPG and IQL."""
+    return config.policy_delay if config.algo == "td3bc" else 1
+
+
+def target_interval(config: OfflineBaselinesConfig) -> int:
+    """Updates between soft target updates: ``target_every``, by default with the actor."""
+    return actor_interval(config) if config.target_every is None else config.target_every
+
+
 def evaluation_env(env_name: str, norm: ObservationNorm | None) -> EnvBase:
     """The evaluation environment, standardising observations as the data were."""
     env = make_env(env_name)
@@ -229,11 +245,10 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
     actor_optimizer = torch.optim.Adam(actor_params, lr=config.actor_lr)
     critic_optimizer = torch.optim.Adam(critic_params, lr=config.critic_lr)
     target_updater = SoftUpdate(loss, tau=config.tau)
-    actor_every = config.policy_delay if config.algo == "td3bc" else 1
     update = gradient_step(loss, buffer.sample,
-                           [(critic_optimizer, 1), (actor_optimizer, actor_every)],
+                           [(critic_optimizer, 1), (actor_optimizer, actor_interval(config))],
                            log_keys=LOG_KEYS[config.algo], after_step=target_updater.step,
-                           after_step_every=actor_every)
+                           after_step_every=target_interval(config))
     env_name, max_steps = ((CARTPOLE_ENV, CARTPOLE_STEPS) if config.task == "cartpole"
                            else (MOUNTAINCAR_ENV, MOUNTAINCAR_STEPS))
     eval_env = evaluation_env(env_name, norm)

@@ -9,12 +9,14 @@ from recipes import offline_baselines
 from recipes.nopg_cartpole import NOPGCartPoleConfig
 from recipes.offline_baselines import (
     OfflineBaselinesConfig,
+    actor_interval,
     build_loss,
     evaluation_env,
     load_data,
     normalized,
     normalizes_observations,
     observation_norm,
+    target_interval,
 )
 from tests.recipes.resume_check import assert_crash_and_resume_match, assert_same_metrics
 
@@ -79,6 +81,18 @@ def test_td3bc_standardises_the_observations_of_the_data_and_of_the_evaluation()
                           (raw.reset()["observation"] - mean) / (std + 1e-3), atol=1e-5)
 
 
+def test_targets_move_with_the_actor_unless_target_every_says_otherwise(tmp_path):
+    defaults = [OfflineBaselinesConfig(algo=a) for a in ("ddpg", "td3bc", "iql")]
+    assert [actor_interval(c) for c in defaults] == [1, 2, 1]
+    assert [target_interval(c) for c in defaults] == [1, 2, 1]
+    assert target_interval(OfflineBaselinesConfig(algo="td3bc", target_every=1)) == 1
+    assert target_interval(OfflineBaselinesConfig(algo="ddpg", target_every=3)) == 3
+    argv = [*SMOKE, "--algo", "td3bc", "--seed", "1"]
+    delayed = offline_baselines.main([*argv, "--out", str(tmp_path / "delayed")])
+    every = offline_baselines.main([*argv, "--target-every", "1", "--out", str(tmp_path / "every")])
+    assert (delayed["train/loss_qvalue"] != every["train/loss_qvalue"]).all()
+
+
 @pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
 def test_same_seed_gives_the_same_metrics(algo, tmp_path):
     argv = [*SMOKE, "--algo", algo, "--seed", "1"]
@@ -109,6 +123,7 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
     (["--updates", "30", "--eval-every", "20"], "multiple of eval_every"),
     (["--iql-expectile", "1.0"], "iql_expectile must be in (0, 1)"),
     (["--demonstrations", "11"], "demonstrations must be in 1-10"),
+    (["--target-every", "0"], "target_every must be None or >= 1"),
 ])
 def test_impossible_configs_exit_before_any_work(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
