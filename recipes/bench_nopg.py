@@ -220,7 +220,8 @@ def dataset_source(config: BenchNOPGConfig, n: int) -> str:
 def dataset_path(out: Path, config: BenchNOPGConfig, n: int) -> Path:
     """The cached dataset of size n (generated on first use, shared by both backends)."""
     from pipeline.cartpole import cartpole_random_agent
-    from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid, save_dataset
+    from pipeline.datasets import save_dataset
+    from pipeline.pendulum import pendulum_random_agent, pendulum_uniform_grid
 
     source = dataset_source(config, n)
     path = out / "datasets" / f"{source}_n{n}_seed{config.seed}"

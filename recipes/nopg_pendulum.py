@@ -3,7 +3,7 @@
 The policy (one hidden layer of 50 ReLU units, action ``2 tanh(f(s))``; NOPG-S adds
 ``sigma = sigmoid(g(s))``) is optimised with Adam on the NOPG objective of one offline dataset
 of Gymnasium's ``Pendulum-v1``, without any interaction, then evaluated on 500-step episodes
-from the bottom (theta = pi, theta_dot = 0). Datasets (``pipeline.datasets``):
+from the bottom (theta = pi, theta_dot = 0). Datasets (``pipeline.pendulum``):
 
 - ``grid``: the uniform grid of Table B.2, ``dataset_size = 2 k^2`` (k values of theta and of
   theta_dot, torques {-2, 2}); its bandwidths are ``grid_bandwidth_scale`` times the grid
@@ -37,12 +37,16 @@ from modules.nopg import Bandwidths, NOPGLoss
 from modules.policies import nopg_actor
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
-from pipeline.datasets import pendulum_random_agent, pendulum_uniform_grid
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
 from pipeline.offline import gradient_step, train_offline
-from pipeline.pendulum import BOTTOM_OBSERVATION, ENV_NAME
+from pipeline.pendulum import (
+    BOTTOM_OBSERVATION,
+    ENV_NAME,
+    pendulum_random_agent,
+    pendulum_uniform_grid,
+)
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_pendulum"
