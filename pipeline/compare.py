@@ -160,6 +160,27 @@ def read_table(path: Path) -> pd.DataFrame:
     return table[TABLE_COLUMNS]
 
 
+def combine(tables: Sequence[pd.DataFrame]) -> pd.DataFrame:
+    """The tables' rows in one, each method's rows together (methods in order of first
+    appearance) and sorted by value, so that a label given both to ``--table`` rows and to
+    ``--method`` runs draws one line.
+
+    Raises:
+        ValueError: if two rows share a method and a value.
+    """
+    table = pd.concat(tables, ignore_index=True)
+    repeated = table[table.duplicated(["method", "value"], keep=False)]
+    if not repeated.empty:
+        pairs = sorted({(m, v) for m, v in zip(repeated["method"], repeated["value"],
+                                                strict=True)})
+        raise ValueError(f"two rows of one method and value {pairs}: drop one from the "
+                         "--table file or give the --method another label")
+    order = {label: index for index, label in enumerate(dict.fromkeys(table["method"]))}
+    return (table.assign(_order=table["method"].map(order))
+            .sort_values(["_order", "value"], kind="stable")
+            .drop(columns="_order").reset_index(drop=True))
+
+
 def metrics_of(source: Source) -> list[pd.DataFrame]:
     """Each run's metrics: the runs under a sweep folder, or the files matched by a ``DIR``
     that ends in ``.csv`` (a glob: absolute, or relative to the working directory).
@@ -250,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
         if args.method:
             tables.append(summarise([parse_source(s) for s in args.method], args.field,
                                     args.metric))
-        table = pd.concat(tables, ignore_index=True)
+        table = combine(tables)
         online = curves([parse_source(s) for s in args.curve], args.metric)
         reference = {label: float(value) for label, _, value in
                      (r.rpartition("=") for r in args.reference)}

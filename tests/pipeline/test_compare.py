@@ -133,3 +133,25 @@ def test_a_figure_is_redrawn_from_an_earlier_table_and_metrics_files(sweep, tmp_
     for argv in (["--table", str(tmp_path / "bad.csv")], ["--table", "missing.csv"], []):
         with pytest.raises(SystemExit):
             compare.main(["--field", "dataset_size", *argv, "--out", str(redrawn)])
+
+
+def test_a_label_of_table_rows_and_of_runs_draws_one_line_and_refuses_repeats(sweep, tmp_path,
+                                                                              capsys):
+    first = tmp_path / "first"
+    compare.main(["--field", "dataset_size", "--method", f"A={sweep}:algo=a", "--out",
+                  str(first)])  # A at 100 and 1000
+    extra = tmp_path / "extra"
+    for seed in range(3):
+        write_run(extra, "algo=a,dataset_size=300", seed, {"algo": "a", "dataset_size": 300},
+                  {"step": [20], "eval/return_mean": [30.0 + seed]})
+    table = compare.main(["--field", "dataset_size", "--table", f"{first}.csv",
+                          "--method", f"B={sweep}:algo=b", "--method", f"A={extra}",
+                          "--out", str(tmp_path / "pooled")])
+    assert list(zip(table["method"], table["value"], table["median"], strict=True)) == [
+        ("A", 100.0, 11.0), ("A", 300.0, 31.0), ("A", 1000.0, 101.0),
+        ("B", 100.0, 111.0), ("B", 1000.0, 201.0)]
+    with pytest.raises(SystemExit):
+        compare.main(["--field", "dataset_size", "--table", f"{first}.csv", "--method",
+                      f"A={sweep}:algo=a,dataset_size=100", "--out", str(tmp_path / "twice")])
+    assert "two rows of one method and value [('A', 100.0)]" in capsys.readouterr().err
+    assert not (tmp_path / "twice.csv").exists()
