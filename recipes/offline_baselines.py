@@ -17,8 +17,10 @@ with the environment:
 - ``td3bc``: ``TD3BCLoss`` (Fujimoto & Gu, 2021): TD3 with twin critics, target-policy noise
   and a delayed actor whose loss adds ``(a - a_data)^2`` with weight ``alpha`` normalised
   by the critic's scale; the target networks move with the delayed actor (``target_every``
-  moves them on another schedule), and observations are standardised by the data's mean
-  and standard deviation (+1e-3), as in the paper.
+  moves them on another schedule, which on mountain car changes nothing:
+  ``results/mountaincar_td3bc_ablation.csv``), and observations are standardised by the
+  data's mean and standard deviation (+1e-3), as in the paper (on mountain car, what makes
+  TD3+BC work).
 - ``iql``: ``IQLLoss`` (Kostrikov et al., 2022): an expectile value function, twin critics
   bootstrapped from it, and advantage-weighted regression of the actor on the data. Left
   out from the paper's locomotion settings: its reward normalisation and the cosine schedule
