@@ -171,8 +171,7 @@ def combine(tables: Sequence[pd.DataFrame]) -> pd.DataFrame:
     table = pd.concat(tables, ignore_index=True)
     repeated = table[table.duplicated(["method", "value"], keep=False)]
     if not repeated.empty:
-        pairs = sorted({(m, v) for m, v in zip(repeated["method"], repeated["value"],
-                                                strict=True)})
+        pairs = sorted(set(zip(repeated["method"], repeated["value"], strict=True)))
         raise ValueError(f"two rows of one method and value {pairs}: drop one from the "
                          "--table file or give the --method another label")
     order = {label: index for index, label in enumerate(dict.fromkeys(table["method"]))}
