@@ -18,8 +18,9 @@ or ``act`` takes one transition or state per run (tensors of shape ``[R]``).
   The ordinary heads all move towards the unbiased ensemble target
   ``r + gamma mean_k max_a' Q~_k(s', a')`` (eq. 7.9), ``Q_E`` towards
   :func:`modules.odqn.exploration_target` (eq. 7.11, no extrinsic reward) with a fixed
-  ``eta`` (10). Per episode an ordinary head ``k`` is drawn and the optimistic policy
-  ``argmax_a Q~_k(s, a) + Q_E(s, a)`` acts (the thesis's OQL always acts optimistically).
+  ``eta`` (1; the thesis gives none for the tabular runs). Per episode an ordinary head
+  ``k`` is drawn and the optimistic policy ``argmax_a Q~_k(s, a) + Q_E(s, a)`` acts (the
+  thesis's OQL always acts optimistically).
   Because the ordinary heads share their target, the ``n``-th central moment of an updated
   cell across them is multiplied by exactly ``(1 - alpha)^n`` (Theorem 9, eq. 7.12).
 
@@ -181,7 +182,7 @@ class OptimisticQLearning(TabularAgent):
 
     first_head = 1
 
-    def __init__(self, tables: Tensor, *, eta: float = 10.0, **kwargs) -> None:
+    def __init__(self, tables: Tensor, *, eta: float = 1.0, **kwargs) -> None:
         super().__init__(tables, **kwargs)
         self.eta = eta
 
@@ -223,7 +224,7 @@ def bootstrapped_q_learning(num_states: int, num_actions: int, *, num_tables: in
 
 
 def optimistic_q_learning(num_states: int, num_actions: int, *, num_tables: int = 10,
-                          eta: float = 10.0, runs: int = 1, seed: int = 0,
+                          eta: float = 1.0, runs: int = 1, seed: int = 0,
                           **kwargs) -> OptimisticQLearning:
     """OQL: ``Q_E`` (table 0) at 0 and ``num_tables - 1`` ordinary heads from ``N(0, 2^2)``."""
     generator = torch.Generator().manual_seed(seed)

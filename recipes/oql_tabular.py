@@ -4,9 +4,10 @@ the Taxi maze and Frozen Lake 8x8.
 Each algorithm learns ``seeds`` independent runs in lockstep (``modules.tabular`` keeps one
 set of tables per run; ``pipeline.finite_mdp`` steps one copy of the task per run), with the
 settings of Table D.1: step size 0.15, epsilon-greedy 0.01, tables from ``N(0, 2^2)`` (OIQL:
-every entry at the task's largest reward), 10 tables for BQL and OQL, ``eta = 10`` for OQL.
-Every ``eval_every`` steps each run's greedy policy (the majority vote of its ordinary
-tables) plays ``eval_episodes`` episodes on its own copy of the task.
+every entry at the task's largest reward), 10 tables for BQL and OQL, ``eta = 1`` for OQL
+(the thesis gives none; ``results/oql_eta_sweep.csv`` compares 0.3 to 100). Every
+``eval_every`` steps each run's greedy policy (the majority vote of its ordinary tables) plays
+``eval_episodes`` episodes on its own copy of the task.
 
 Outputs in ``--out``:
 
@@ -85,7 +86,7 @@ class OQLTabularConfig(RecipeConfig):
     lr: float = param(0.15, "Step size alpha (Table D.1).")
     epsilon: float = param(0.01, "Epsilon of the epsilon-greedy behaviour (Table D.1).")
     num_tables: int = param(10, "Tables of BQL and OQL (OQL: Q_E and 9 ordinary heads).")
-    eta: float = param(10.0, "OQL's optimism temperature.")
+    eta: float = param(1.0, "OQL's optimism temperature.")
     eval_every: int = param(1_000, "Steps between greedy evaluations.")
     eval_episodes: int = param(1, "Greedy episodes per run and evaluation.")
 
