@@ -43,6 +43,7 @@ from torch import Tensor
 from modules.odqn import exploration_target
 
 __all__ = [
+    "OQL_ETA",
     "OptimisticQLearning",
     "QLearning",
     "TabularAgent",
@@ -54,6 +55,7 @@ __all__ = [
 ]
 
 INIT_STD = 2.0  # N(0, 2^2) initial tables (Table D.1)
+OQL_ETA = 1.0  # OQL's optimism temperature (not in Table D.1: results/oql_eta_sweep.csv)
 EVAL_GENERATOR_OFFSET = 1_000_003  # the evaluation ties' seed, from the agent's seed
 
 
@@ -182,7 +184,7 @@ class OptimisticQLearning(TabularAgent):
 
     first_head = 1
 
-    def __init__(self, tables: Tensor, *, eta: float = 1.0, **kwargs) -> None:
+    def __init__(self, tables: Tensor, *, eta: float = OQL_ETA, **kwargs) -> None:
         super().__init__(tables, **kwargs)
         self.eta = eta
 
@@ -224,7 +226,7 @@ def bootstrapped_q_learning(num_states: int, num_actions: int, *, num_tables: in
 
 
 def optimistic_q_learning(num_states: int, num_actions: int, *, num_tables: int = 10,
-                          eta: float = 1.0, runs: int = 1, seed: int = 0,
+                          eta: float = OQL_ETA, runs: int = 1, seed: int = 0,
                           **kwargs) -> OptimisticQLearning:
     """OQL: ``Q_E`` (table 0) at 0 and ``num_tables - 1`` ordinary heads from ``N(0, 2^2)``."""
     generator = torch.Generator().manual_seed(seed)

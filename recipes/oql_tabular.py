@@ -55,6 +55,7 @@ import torch
 from torch import Tensor
 
 from modules.tabular import (
+    OQL_ETA,
     TabularAgent,
     bootstrapped_q_learning,
     optimistic_init_q_learning,
@@ -86,7 +87,7 @@ class OQLTabularConfig(RecipeConfig):
     lr: float = param(0.15, "Step size alpha (Table D.1).")
     epsilon: float = param(0.01, "Epsilon of the epsilon-greedy behaviour (Table D.1).")
     num_tables: int = param(10, "Tables of BQL and OQL (OQL: Q_E and 9 ordinary heads).")
-    eta: float = param(1.0, "OQL's optimism temperature.")
+    eta: float = param(OQL_ETA, "OQL's optimism temperature.")
     eval_every: int = param(1_000, "Steps between greedy evaluations.")
     eval_episodes: int = param(1, "Greedy episodes per run and evaluation.")
 
