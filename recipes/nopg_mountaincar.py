@@ -52,13 +52,11 @@ from pipeline.datasets import (
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
+from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS, GYM_ID
 from pipeline.offline import gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_mountaincar"
-GYM_ID = "MountainCarContinuous-v0"
-ENV_NAME = f"gym:{GYM_ID}"
-MAX_STEPS = 999  # the environment's time limit
 DEMONSTRATOR_MEAN, DEMONSTRATOR_BEST = 82.4, 90.9  # returns of the ten demonstrations
 
 
@@ -171,7 +169,7 @@ def train(config: NOPGMountainCarConfig,
     train_offline(update, objects={"loss": loss, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
-                                                   max_steps=MAX_STEPS, seed=config.seed),
+                                                   max_steps=EPISODE_STEPS, seed=config.seed),
                   out=out, run=run, desc="nopg_mountaincar")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
@@ -190,7 +188,7 @@ def greedy_trajectory(policy: TensorDictModule, initial: np.ndarray) -> np.ndarr
     env.unwrapped.state = np.asarray(initial, dtype=np.float64)
     states = [np.asarray(initial)]
     with torch.no_grad():
-        for _ in range(MAX_STEPS):
+        for _ in range(EPISODE_STEPS):
             obs = torch.as_tensor(states[-1], dtype=torch.float32)[None]
             action = policy(TensorDict({"observation": obs}, [1]))["action"][0].numpy()
             state, _, terminated, truncated, _ = env.step(action)

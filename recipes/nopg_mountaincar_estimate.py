@@ -56,11 +56,10 @@ from pipeline.datasets import HUMAN_DEMOS_EPISODES
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import CSVLogger
+from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
-    ENV_NAME,
-    MAX_STEPS,
     NOPGMountainCarConfig,
     make_loss,
     seed_demonstrations,
@@ -170,7 +169,7 @@ def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
     rows = []
     for name, policy in policies.items():
         episodes = evaluate_episodes(eval_env, policy, episodes=config.eval_episodes,
-                                     max_steps=MAX_STEPS, seed=base.seed, gamma=base.gamma)
+                                     max_steps=EPISODE_STEPS, seed=base.seed, gamma=base.gamma)
         env_return = episodes.returns.mean().item()
         in_env = dict(env_discounted_return=episodes.discounted_returns.mean().item(),
                       env_steps=episodes.lengths.double().mean().item(),

@@ -70,12 +70,12 @@ from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mounta
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
+from pipeline.mountaincar import ENV_NAME as MOUNTAINCAR_ENV
+from pipeline.mountaincar import EPISODE_STEPS as MOUNTAINCAR_STEPS
 from pipeline.offline import BestPolicy, gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.offline_baselines"
-MOUNTAINCAR_ENV = "gym:MountainCarContinuous-v0"
-MOUNTAINCAR_STEPS = 999  # the environment's time limit
 HELDOUT_SEED_OFFSET = 7_000_003  # the best policy's own episodes, apart from every other seed
 NORMALISATION_EPS = 1e-3  # TD3+BC's addition to the standard deviation
 OBSERVATION_DIMS = {"cartpole": 5, "mountaincar": 2}

@@ -6,9 +6,9 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from pipeline.config import ConfigError
+from pipeline.mountaincar import EPISODE_STEPS
 from recipes import nopg_mountaincar_estimate as check
 from recipes.nopg_mountaincar import (
-    MAX_STEPS,
     NOPGMountainCarConfig,
     seed_demonstrations,
     with_training_reward,
@@ -48,7 +48,7 @@ def test_table_scores_every_policy_at_every_setting_against_nopgs_own_run(tmp_pa
     run_metrics = pd.read_csv(tmp_path / "run" / "nopg" / "metrics.csv")
     assert nopg.env_return.iloc[0] == pytest.approx(run_metrics["eval/return_mean"].iloc[-1])
     for r in table.itertuples():  # the step counts of the environment and of the model
-        assert 1 <= r.env_steps <= MAX_STEPS and r.env_discounted_steps <= r.env_steps
+        assert 1 <= r.env_steps <= EPISODE_STEPS and r.env_discounted_steps <= r.env_steps
         assert r.model_equivalent_steps == pytest.approx(
             equivalent_steps(r.model_discounted_steps, 0.99))
     written = pd.read_csv(tmp_path / "run" / "estimates.csv")

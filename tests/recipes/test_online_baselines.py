@@ -1,10 +1,12 @@
-"""Determinism, resume equivalence, config checks and learning of recipes/online_cartpole.py."""
+"""Determinism, resume equivalence, config checks and learning of recipes/online_baselines.py."""
+
+import json
 
 import pytest
 
 from pipeline import online
 from pipeline.envs import make_env
-from recipes import online_cartpole
+from recipes import online_baselines
 from tests.recipes.resume_check import (
     assert_crash_and_resume_match,
     assert_same_metrics,
@@ -15,7 +17,7 @@ SMOKE = ["--preset", "smoke", "--no-progress"]
 
 
 def run(out, *extra):
-    return online_cartpole.main([*SMOKE, "--out", str(out), *extra])
+    return online_baselines.main([*SMOKE, "--out", str(out), *extra])
 
 
 @pytest.mark.parametrize("algo", ["td3", "sac"])
@@ -36,7 +38,7 @@ def test_same_seed_gives_identical_metrics(algo, tmp_path):
 @pytest.mark.parametrize("algo", ["td3", "sac"])
 def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, monkeypatch):
     argv = [*SMOKE, "--algo", algo, "--seed", "0"]
-    logged = assert_crash_and_resume_match(online_cartpole, argv, tmp_path, monkeypatch,
+    logged = assert_crash_and_resume_match(online_baselines, argv, tmp_path, monkeypatch,
                                            kill_at_save=2, saver=online)
     # killed at its second checkpoint: the row at 2000 was logged, the run resumes from 1000
     assert logged == [1000, 2000]
@@ -47,6 +49,7 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, mon
     (["--num-frames", "2500"], "num_frames (2500) must be a multiple of eval_every (1000)"),
     (["--init-random-frames", "505"], "must be a multiple of frames_per_batch"),
     (["--algo", "ddpg"], "invalid choice: 'ddpg'"),
+    (["--task", "acrobot"], "invalid choice: 'acrobot'"),
 ])
 def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -56,6 +59,19 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
     assert not (tmp_path / "config.json").exists()
 
 
+@pytest.mark.parametrize("algo", ["td3", "sac"])
+def test_mountaincar_smoke_runs_on_the_gym_task_and_is_deterministic(algo, tmp_path):
+    a = run(tmp_path / "a", "--task", "mountaincar", "--algo", algo, "--seed", "0")
+    b = run(tmp_path / "b", "--task", "mountaincar", "--algo", algo, "--seed", "0")
+    assert list(a["step"]) == [1000, 2000]
+    assert_same_metrics(a, b)
+    config = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert config["config"]["task"] == "mountaincar"
+    # one episode from the reset (x in [-0.6, -0.4] at rest) can reach the goal (+100) or
+    # not: its return lies in [-0.1 * 999, 100]
+    assert (a["eval/return_mean"] >= -99.9).all() and (a["eval/return_mean"] <= 100).all()
+
+
 @pytest.mark.slow
 def test_td3_default_preset_balances(tmp_path):
     """TD3, the default preset (50k environment steps, about 12 minutes here), seed 0.
@@ -63,13 +79,13 @@ def test_td3_default_preset_balances(tmp_path):
     Measured: final greedy return 999.3 (at steps 5k, 10k, ..., 50k: 141.6, 234.0, 466.5,
     506.3, 559.4, 573.0, 680.0, 779.7, 972.7, 999.3; uniformly random forces score about 330).
     """
-    metrics = online_cartpole.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
+    metrics = online_baselines.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 950
 
 
 def test_td3_moves_its_target_networks_with_the_delayed_actor_and_sac_after_every_update():
-    env = make_env(online_cartpole.ENV_NAME, seed=0)
-    td3 = online_cartpole.OnlineCartpoleConfig(algo="td3", policy_delay=3)
-    sac = online_cartpole.OnlineCartpoleConfig(algo="sac", policy_delay=3)
-    assert online_cartpole.build_agent(td3, env).target_every == 3
-    assert online_cartpole.build_agent(sac, env).target_every == 1
+    env = make_env(online_baselines.CARTPOLE_ENV, seed=0)
+    td3 = online_baselines.OnlineBaselinesConfig(algo="td3", policy_delay=3)
+    sac = online_baselines.OnlineBaselinesConfig(algo="sac", policy_delay=3)
+    assert online_baselines.build_agent(td3, env).target_every == 3
+    assert online_baselines.build_agent(sac, env).target_every == 1

@@ -1,12 +1,15 @@
-"""Online TD3 and SAC on dm_control cart-pole balance: the online baseline of NOPG's cart-pole.
+"""Online TD3 and SAC on NOPG's tasks: the online baselines of NOPG's cart-pole and mountain car.
 
-NOPG (``recipes.nopg_cartpole``) learns to balance from at most 3000 random transitions and no
+NOPG learns cart-pole balance from at most 3000 random transitions (``recipes.nopg_cartpole``)
+and the mountain car from two human demonstrations (``recipes.nopg_mountaincar``), with no
 further interaction; this recipe gives the online methods' greedy return against the number
 of environment steps they collected, so the two can be read off the same x-axis. TorchRL's
 own pieces, wired by the shared pipeline: ``TD3Loss`` or ``SACLoss`` (twin Q-networks and
 their targets, updated with ``SoftUpdate``), a ``Collector`` and a uniform
-``TensorDictReplayBuffer`` on ``dmc:cartpole/balance`` (force in [-1, 1], 1000-step episodes,
-return at most 1000).
+``TensorDictReplayBuffer``. Tasks (``task``): ``cartpole``, ``dmc:cartpole/balance`` (force
+in [-1, 1], 1000-step episodes, return at most 1000), and ``mountaincar``,
+``gym:MountainCarContinuous-v0`` (force in [-1, 1], 100 at the goal less 0.1 a^2 per step,
+episodes end at the goal or after 999 steps).
 
 Settings: the first ``init_random_frames`` steps take uniformly random actions, then every
 batch of ``frames_per_batch`` steps is followed by ``updates_per_batch`` gradient updates (one
@@ -17,18 +20,20 @@ steps its actor, and with it the target networks, every ``policy_delay`` critic 
 head for the scale of a tanh-squashed Gaussian whose mean action ``tanh(loc)`` is evaluated,
 and learns its entropy weight alpha (TorchRL's defaults: alpha 1 at first, target entropy -1).
 The critics are MLPs of ``critic_hidden`` ReLU units on (observation, action). Every
-``eval_every`` steps the greedy policy is evaluated on ``eval_episodes`` 1000-step episodes
-from fixed initial states and a checkpoint is written (``--resume`` continues from it). A
-multiple of 1000 for ``eval_every`` keeps the collector's segments aligned with the episodes.
+``eval_every`` steps the greedy policy is evaluated on ``eval_episodes`` episodes from fixed
+initial states and a checkpoint is written (``--resume`` continues from it). The collector
+starts a new episode at every evaluation: on cart-pole a multiple of 1000 for ``eval_every``
+keeps these segments aligned with the episodes, on the mountain car an episode still running
+there is cut (its transitions stay in the buffer, without a terminal flag).
 
 Outputs: ``metrics.csv`` (per evaluation: ``eval/return_mean``, ``eval/return_std``, the
 training losses, SAC's alpha and the finished training episodes' return since the last row,
 updates, time) and ``learning_curve.png``. Both methods over seeds, with the sweep::
 
-    python -m pipeline.sweep recipes.online_cartpole --seeds 0 1 2 --vary algo=td3,sac \\
-        --out runs/online_cartpole
+    python -m pipeline.sweep recipes.online_baselines --seeds 0 1 2 --vary algo=td3,sac \\
+        --vary task=cartpole,mountaincar --out runs/online_baselines
 
-Run ``python -m recipes.online_cartpole --help`` for every option; ``--preset smoke`` runs in
+Run ``python -m recipes.online_baselines --help`` for every option; ``--preset smoke`` runs in
 well under a minute.
 """
 
@@ -55,24 +60,32 @@ from torchrl.modules.distributions import TanhNormal
 from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss
 
 from modules.policies import TanhPolicy
-from pipeline.cartpole import ENV_NAME, EPISODE_STEPS
+from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
+from pipeline.cartpole import EPISODE_STEPS as CARTPOLE_STEPS
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
+from pipeline.mountaincar import ENV_NAME as MOUNTAINCAR_ENV
+from pipeline.mountaincar import EPISODE_STEPS as MOUNTAINCAR_STEPS
 from pipeline.online import require_schedule, train_online
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
-RECIPE = "recipes.online_cartpole"
+RECIPE = "recipes.online_baselines"
 EVAL_SEED_OFFSET = 1_000_003
-MAX_ACTION = 1.0  # dm_control's force bounds are [-1, 1]
+MAX_ACTION = 1.0  # both tasks' force bounds are [-1, 1]
+#: Each task's environment and episode length (its time limit).
+TASKS = {"cartpole": (CARTPOLE_ENV, CARTPOLE_STEPS),
+         "mountaincar": (MOUNTAINCAR_ENV, MOUNTAINCAR_STEPS)}
 LABELS = {"td3": "TD3", "sac": "SAC"}
 
 
 @dataclass(frozen=True)
-class OnlineCartpoleConfig(RecipeConfig):
+class OnlineBaselinesConfig(RecipeConfig):
     algo: Literal["td3", "sac"] = param("td3", "TD3 (TorchRL's TD3Loss) or SAC (SACLoss).")
+    task: Literal["cartpole", "mountaincar"] = param("cartpole", "dmc:cartpole/balance or "
+                                                     "gym:MountainCarContinuous-v0.")
     num_frames: int = param(50_000, "Environment steps collected in total.")
     frames_per_batch: int = param(10, "Steps per collector batch.")
     updates_per_batch: int = param(10, "Gradient updates after each collector batch.")
@@ -92,8 +105,7 @@ class OnlineCartpoleConfig(RecipeConfig):
                                           "actions (clipped to [-1, 1]).")
     policy_delay: int = param(2, "TD3: critic updates per actor update.")
     eval_every: int = param(5_000, "Steps between evaluations and checkpoints.")
-    eval_episodes: int = param(5, "Greedy 1000-step evaluation episodes (fixed initial "
-                                  "states).")
+    eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
 
     def validate(self) -> None:
         for name in ("num_frames", "frames_per_batch", "updates_per_batch", "buffer_size",
@@ -136,7 +148,7 @@ class Agent:
     target_every: int  # the target networks move on the updates whose number it divides
 
 
-def build_agent(config: OnlineCartpoleConfig, env: EnvBase) -> Agent:
+def build_agent(config: OnlineBaselinesConfig, env: EnvBase) -> Agent:
     """TD3 or SAC with NOPG's policy network and ``critic_hidden`` critics."""
     obs_dim = env.observation_spec["observation"].shape[-1]
     act_dim = env.action_spec.shape[-1]
@@ -148,7 +160,7 @@ def build_agent(config: OnlineCartpoleConfig, env: EnvBase) -> Agent:
     return build(config, env, critic, obs_dim, act_dim)
 
 
-def _build_td3(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
+def _build_td3(config: OnlineBaselinesConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
                act_dim: int) -> Agent:
     actor = TensorDictModule(TanhPolicy(obs_dim, act_dim, config.hidden, MAX_ACTION,
                                         stochastic=False), ["observation"], ["action"])
@@ -175,7 +187,7 @@ def _build_td3(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator
                  target_every=config.policy_delay)
 
 
-def _build_sac(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
+def _build_sac(config: OnlineBaselinesConfig, env: EnvBase, critic: ValueOperator, obs_dim: int,
                act_dim: int) -> Agent:
     net = torch.nn.Sequential(torch.nn.Linear(obs_dim, config.hidden), torch.nn.ReLU(),
                               torch.nn.Linear(config.hidden, 2 * act_dim),
@@ -206,7 +218,7 @@ def _build_sac(config: OnlineCartpoleConfig, env: EnvBase, critic: ValueOperator
     return Agent(loss, actor, actor, optimizers, update, target_every=1)
 
 
-def _adam(params: TensorDictBase, config: OnlineCartpoleConfig) -> torch.optim.Adam:
+def _adam(params: TensorDictBase, config: OnlineBaselinesConfig) -> torch.optim.Adam:
     return torch.optim.Adam(params.values(True, True), lr=config.lr)
 
 
@@ -216,12 +228,13 @@ def _step(optimizer: torch.optim.Optimizer, loss_value: torch.Tensor) -> None:
     optimizer.step()
 
 
-def train(config: OnlineCartpoleConfig, run: Run) -> pd.DataFrame:
+def train(config: OnlineBaselinesConfig, run: Run) -> pd.DataFrame:
     """Train, evaluate, log and checkpoint; return the metrics table."""
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
-    env = make_env(ENV_NAME, seed=config.seed)
-    eval_env = make_env(ENV_NAME)
+    env_name, episode_steps = TASKS[config.task]
+    env = make_env(env_name, seed=config.seed)
+    eval_env = make_env(env_name)
     agent = build_agent(config, env)
     target_updater = SoftUpdate(agent.loss, tau=config.tau)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
@@ -241,22 +254,22 @@ def train(config: OnlineCartpoleConfig, run: Run) -> pd.DataFrame:
                  init_random_frames=config.init_random_frames, eval_every=config.eval_every,
                  evaluate=lambda: evaluate_policy(eval_env, agent.greedy,
                                                   episodes=config.eval_episodes,
-                                                  max_steps=EPISODE_STEPS,
+                                                  max_steps=episode_steps,
                                                   seed=config.seed + EVAL_SEED_OFFSET),
-                 seed=config.seed, out=out, run=run, desc="online_cartpole")
+                 seed=config.seed, out=out, run=run, desc=f"{config.algo}_{config.task}")
     label = LABELS[config.algo]
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
-                         title=f"{label} on {ENV_NAME}")
+                         title=f"{label} on {env_name}")
     return pd.read_csv(out / METRICS_FILE)
 
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
-    run = parse_cli(OnlineCartpoleConfig, PRESETS, argv, description=__doc__,
-                    default_out="runs/online_cartpole")
+    run = parse_cli(OnlineBaselinesConfig, PRESETS, argv, description=__doc__,
+                    default_out="runs/online_baselines")
     metrics = train(run.config, run)
     final = metrics["eval/return_mean"].iloc[-1]
-    print(f"{LABELS[run.config.algo]}: final greedy return {final:.1f} "
+    print(f"{LABELS[run.config.algo]} on {run.config.task}: final greedy return {final:.1f} "
           f"(best {metrics['eval/return_mean'].max():.1f}) after "
           f"{int(metrics['step'].iloc[-1])} environment steps in "
           f"{metrics['time/elapsed_s'].iloc[-1]:.0f} s; outputs in {run.out}")
