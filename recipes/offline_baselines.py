@@ -62,18 +62,15 @@ from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCL
 
 from modules.policies import nopg_actor
 from pipeline.cartpole import DATA_CART_RANGE, cartpole_random_agent
-from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
-from pipeline.cartpole import EPISODE_STEPS as CARTPOLE_STEPS
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mountaincar_human_demos
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.mountaincar import ENV_NAME as MOUNTAINCAR_ENV
-from pipeline.mountaincar import EPISODE_STEPS as MOUNTAINCAR_STEPS
 from pipeline.offline import BestPolicy, gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.tasks import TASK_ENVS
 
 RECIPE = "recipes.offline_baselines"
 HELDOUT_SEED_OFFSET = 7_000_003  # the best policy's own episodes, apart from every other seed
@@ -251,8 +248,7 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
                            [(critic_optimizer, 1), (actor_optimizer, actor_interval(config))],
                            log_keys=LOG_KEYS[config.algo], after_step=target_updater.step,
                            after_step_every=target_interval(config))
-    env_name, max_steps = ((CARTPOLE_ENV, CARTPOLE_STEPS) if config.task == "cartpole"
-                           else (MOUNTAINCAR_ENV, MOUNTAINCAR_STEPS))
+    env_name, max_steps = TASK_ENVS[config.task]
     eval_env = evaluation_env(env_name, norm)
 
     def evaluate(policy: torch.nn.Module, episodes: int, seed: int) -> torch.Tensor:

@@ -60,24 +60,18 @@ from torchrl.modules.distributions import TanhNormal
 from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss
 
 from modules.policies import TanhPolicy
-from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
-from pipeline.cartpole import EPISODE_STEPS as CARTPOLE_STEPS
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.mountaincar import ENV_NAME as MOUNTAINCAR_ENV
-from pipeline.mountaincar import EPISODE_STEPS as MOUNTAINCAR_STEPS
 from pipeline.online import require_schedule, train_online
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.tasks import TASK_ENVS
 
 RECIPE = "recipes.online_baselines"
 EVAL_SEED_OFFSET = 1_000_003
 MAX_ACTION = 1.0  # both tasks' force bounds are [-1, 1]
-#: Each task's environment and episode length (its time limit).
-TASKS = {"cartpole": (CARTPOLE_ENV, CARTPOLE_STEPS),
-         "mountaincar": (MOUNTAINCAR_ENV, MOUNTAINCAR_STEPS)}
 LABELS = {"td3": "TD3", "sac": "SAC"}
 
 
@@ -232,7 +226,7 @@ def train(config: OnlineBaselinesConfig, run: Run) -> pd.DataFrame:
     """Train, evaluate, log and checkpoint; return the metrics table."""
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
-    env_name, episode_steps = TASKS[config.task]
+    env_name, episode_steps = TASK_ENVS[config.task]
     env = make_env(env_name, seed=config.seed)
     eval_env = make_env(env_name)
     agent = build_agent(config, env)

@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from pipeline import offline
+from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
 from pipeline.cartpole import cartpole_random_agent
 from pipeline.datasets import demonstration_subset, mountaincar_human_demos
 from pipeline.envs import make_env
@@ -73,8 +74,7 @@ def test_td3bc_standardises_the_observations_of_the_data_and_of_the_evaluation()
     assert torch.equal(scaled["action"], data["action"])
     assert torch.equal(data["observation"], load_data(OfflineBaselinesConfig(
         dataset_size=300, seed=2))["observation"])  # the original data are left as they were
-    raw, standardised = make_env(offline_baselines.CARTPOLE_ENV), evaluation_env(
-        offline_baselines.CARTPOLE_ENV, norm)
+    raw, standardised = make_env(CARTPOLE_ENV), evaluation_env(CARTPOLE_ENV, norm)
     raw.set_seed(5)
     standardised.set_seed(5)
     assert torch.allclose(standardised.reset()["observation"],

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from pipeline import online
+from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
 from pipeline.envs import make_env
 from recipes import online_baselines
 from tests.recipes.resume_check import (
@@ -84,7 +85,7 @@ def test_td3_default_preset_balances(tmp_path):
 
 
 def test_td3_moves_its_target_networks_with_the_delayed_actor_and_sac_after_every_update():
-    env = make_env(online_baselines.CARTPOLE_ENV, seed=0)
+    env = make_env(CARTPOLE_ENV, seed=0)
     td3 = online_baselines.OnlineBaselinesConfig(algo="td3", policy_delay=3)
     sac = online_baselines.OnlineBaselinesConfig(algo="sac", policy_delay=3)
     assert online_baselines.build_agent(td3, env).target_every == 3
