@@ -24,6 +24,7 @@ from tensordict import TensorDictBase
 
 from pipeline.checkpoint import load_checkpoint, save_checkpoint
 from pipeline.config import Run
+from pipeline.evaluation import Episodes
 from pipeline.logging import CSVLogger, progress
 from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE
 
@@ -82,18 +83,20 @@ class BestPolicy:
 
 
 def train_offline(update: Update, *, objects: dict, updates: int, eval_every: int,
-                  evaluate: Callable[[], torch.Tensor], out: Path, run: Run,
+                  evaluate: Callable[[], torch.Tensor | Episodes], out: Path, run: Run,
                   desc: str = "train", best_policy: BestPolicy | None = None) -> None:
     """Call ``update`` ``updates`` times, evaluating every ``eval_every`` updates.
 
-    ``evaluate()`` returns the returns ``[episodes]`` of the current policy; each evaluation
-    logs the row ``train/<key>`` for every scalar of the last update, ``eval/return_mean``,
-    ``eval/return_min``, ``eval/return_best`` (the best ``eval/return_mean`` so far: the
-    policy a practitioner keeps by checking it on the system, as the thesis does for offline
-    DDPG), ``time/elapsed_s`` and ``time/update_s`` (the mean seconds per update,
-    evaluations left out), then checkpoints ``objects`` (modules, optimisers, buffers by
-    name). With ``best_policy`` the last row also holds ``eval/best_heldout_return_mean``, the
-    best policy's mean return on episodes of its own (:class:`BestPolicy`).
+    ``evaluate()`` returns the returns ``[episodes]`` of the current policy, or its
+    :class:`~pipeline.evaluation.Episodes`; each evaluation logs the row ``train/<key>`` for
+    every scalar of the last update, ``eval/return_mean``, ``eval/return_min``,
+    ``eval/return_best`` (the best ``eval/return_mean`` so far: the policy a practitioner keeps
+    by checking it on the system, as the thesis does for offline DDPG), ``eval/length_mean``
+    (the mean episode length, when ``evaluate`` gives ``Episodes``), ``time/elapsed_s`` and
+    ``time/update_s`` (the mean seconds per update, evaluations left out), then checkpoints
+    ``objects`` (modules, optimisers, buffers by name). With ``best_policy`` the last row also
+    holds ``eval/best_heldout_return_mean``, the best policy's mean return on episodes of its
+    own (:class:`BestPolicy`).
     """
     if best_policy is not None:
         if not best_policy.policy.state_dict():
@@ -115,7 +118,11 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
             counters["updates"] += 1
             bar.update(1)
         counters["update_s"] += time.perf_counter() - update_start
-        returns = evaluate()
+        evaluation = evaluate()
+        episodic = isinstance(evaluation, Episodes)
+        returns = evaluation.returns if episodic else evaluation  # [episodes]
+        lengths = ({"eval/length_mean": evaluation.lengths.double().mean().item()}
+                   if episodic else {})
         if returns.mean().item() > counters["best_return"]:
             counters["best_return"] = returns.mean().item()
             if best_policy is not None:
@@ -130,6 +137,7 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
             "eval/return_mean": returns.mean().item(),
             "eval/return_min": returns.min().item(),
             "eval/return_best": counters["best_return"],
+            **lengths,
             "time/elapsed_s": counters["elapsed_s"],
             "time/update_s": counters["update_s"] / counters["updates"],
             **heldout,

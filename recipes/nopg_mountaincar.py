@@ -8,7 +8,10 @@ Table B.6: gamma = 0.99, state bandwidth factors (1, 1) and action factor 50 on 
 cross-validated bandwidths, mu_0 from 15 states of the environment's reset distribution,
 1500 updates. Evaluation: the mean undiscounted return of ``eval_episodes`` greedy episodes
 of ``gym:MountainCarContinuous-v0`` from its own initial-state distribution, against the
-demonstrator's (mean 82.4, best 90.9 over the ten demonstrations). NOPG optimises the
+demonstrator's (mean 82.4, best 90.9 over the ten demonstrations), and the mean episode length:
+Gymnasium's return is 100 at the goal less 0.1 a^2 per step, so it rewards sparing the force,
+while under section 5.3.4's reward of -1 per step the return is minus the length, which rewards
+arriving early (the demonstrations take 208-499 steps, 358.9 on average). NOPG optimises the
 reward stored with the demonstrations, Gymnasium's; section 5.3.4 says the thesis gave every
 step a reward of -1 instead, which ``--training-reward time`` does (no better on the 4 pairs
 tried: ``results/nopg_mountaincar_2demos_probes.csv``). The policy reads raw observations, as
@@ -16,11 +19,11 @@ in the thesis; ``--normalize-policy-input true`` standardises them (velocity's s
 1/14 of position's), which raises NOPG's estimate on all 10 pairs of 2 demonstrations and
 lowers the return on 6 (same file).
 
-Outputs: ``metrics.csv`` (``eval/return_mean`` every ``eval_every`` updates, NOPG's own
-``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``: a demonstration
-and NOPG's greedy trajectory from the same initial state in (position, velocity) (figure
-5.9, right). Return against the number of demonstrations over random subsets, with the
-sweep::
+Outputs: ``metrics.csv`` (``eval/return_mean`` and ``eval/length_mean`` every ``eval_every``
+updates, NOPG's own ``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``:
+a demonstration and NOPG's greedy trajectory from the same initial state in (position,
+velocity) (figure 5.9, right). Return against the number of demonstrations over random
+subsets, with the sweep::
 
     python -m pipeline.sweep recipes.nopg_mountaincar --seeds 0 1 2 3 4 5 6 7 8 9 \\
         --vary demonstrations=1,2,5,10 --out runs/nopg_mountaincar_demos
@@ -50,7 +53,7 @@ from pipeline.datasets import (
     mountaincar_human_demos,
 )
 from pipeline.envs import make_env
-from pipeline.evaluation import evaluate_policy
+from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import plot_learning_curves
 from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS, GYM_ID
 from pipeline.offline import gradient_step, train_offline
@@ -58,6 +61,7 @@ from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
 RECIPE = "recipes.nopg_mountaincar"
 DEMONSTRATOR_MEAN, DEMONSTRATOR_BEST = 82.4, 90.9  # returns of the ten demonstrations
+DEMONSTRATOR_MEAN_STEPS, DEMONSTRATOR_FEWEST_STEPS = 358.9, 208  # their lengths
 
 
 @dataclass(frozen=True)
@@ -133,6 +137,12 @@ def demonstration_returns(data: TensorDict) -> dict[int, float]:
             for e in episodes.unique()}
 
 
+def demonstration_lengths(data: TensorDict) -> dict[int, int]:
+    """Steps of each demonstration in ``data`` (to the goal, or to the demonstrator's stop)."""
+    episodes = data["episode"]
+    return {int(e): int((episodes == e).sum()) for e in episodes.unique()}
+
+
 def seed_demonstrations(config: NOPGMountainCarConfig) -> TensorDict:
     """The ``config.demonstrations`` demonstrations drawn with ``config.seed``."""
     return mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
@@ -168,8 +178,9 @@ def train(config: NOPGMountainCarConfig,
                            log_keys=("return_estimate", "solver_residual"))
     train_offline(update, objects={"loss": loss, "optimizer": optimizer},
                   updates=config.updates, eval_every=config.eval_every,
-                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
-                                                   max_steps=EPISODE_STEPS, seed=config.seed),
+                  evaluate=lambda: evaluate_episodes(eval_env, greedy,
+                                                     episodes=config.eval_episodes,
+                                                     max_steps=EPISODE_STEPS, seed=config.seed),
                   out=out, run=run, desc="nopg_mountaincar")
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
@@ -226,13 +237,18 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                     default_out="runs/nopg_mountaincar")
     metrics, _ = train(run.config, run)
     config = run.config
-    demos = demonstration_returns(seed_demonstrations(config))
-    used = ", ".join(f"{episode}: {value:.1f}" for episode, value in demos.items())
+    demos = seed_demonstrations(config)
+    lengths = demonstration_lengths(demos)
+    used = ", ".join(f"{episode}: {value:.1f} in {lengths[episode]} steps"
+                     for episode, value in demonstration_returns(demos).items())
     label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    last = metrics.iloc[-1]
     print(f"{label} from {config.demonstrations} demonstration(s) (returns {used}): mean return "
-          f"{metrics['eval/return_mean'].iloc[-1]:.1f} over {config.eval_episodes} episodes "
-          f"after {int(metrics['step'].iloc[-1])} updates; the demonstrator: mean "
-          f"{DEMONSTRATOR_MEAN}, best {DEMONSTRATOR_BEST}. Outputs in {run.out}")
+          f"{last['eval/return_mean']:.1f} over {config.eval_episodes} episodes, "
+          f"{last['eval/length_mean']:.1f} steps on average, after {int(last['step'])} "
+          f"updates; the demonstrator: mean {DEMONSTRATOR_MEAN} in {DEMONSTRATOR_MEAN_STEPS} "
+          f"steps, best {DEMONSTRATOR_BEST}, fewest steps {DEMONSTRATOR_FEWEST_STEPS}. Outputs "
+          f"in {run.out}")
     return metrics
 
 

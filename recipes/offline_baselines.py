@@ -36,8 +36,9 @@ action). Evaluation: the mean return of ``eval_episodes`` greedy episodes from t
 ``dmc:cartpole/balance``, NOPG evaluates 5; mountain car: ``gym:MountainCarContinuous-v0`` to
 its time limit, NOPG evaluates 20).
 
-Outputs: ``metrics.csv`` (``eval/return_mean``, ``eval/return_best``, the last update's losses
-every ``eval_every`` updates; ``eval/best_heldout_return_mean`` in the last row) and
+Outputs: ``metrics.csv`` (``eval/return_mean``, ``eval/return_best``, ``eval/length_mean`` (the
+mean episode length), the last update's losses every ``eval_every`` updates;
+``eval/best_heldout_return_mean`` in the last row) and
 ``learning_curve.png``. Return against dataset size, with the sweep::
 
     python -m pipeline.sweep recipes.offline_baselines --seeds 0 1 2 3 4 \\
@@ -66,7 +67,7 @@ from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mountaincar_human_demos
 from pipeline.envs import make_env
-from pipeline.evaluation import evaluate_policy
+from pipeline.evaluation import Episodes, evaluate_episodes
 from pipeline.logging import plot_learning_curves
 from pipeline.offline import BestPolicy, gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
@@ -251,9 +252,9 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
     env_name, max_steps = TASK_ENVS[config.task]
     eval_env = evaluation_env(env_name, norm)
 
-    def evaluate(policy: torch.nn.Module, episodes: int, seed: int) -> torch.Tensor:
-        return evaluate_policy(eval_env, policy, episodes=episodes, max_steps=max_steps,
-                               seed=seed)
+    def evaluate(policy: torch.nn.Module, episodes: int, seed: int) -> Episodes:
+        return evaluate_episodes(eval_env, policy, episodes=episodes, max_steps=max_steps,
+                                 seed=seed)
 
     train_offline(update, objects={"loss": loss, "actor_optimizer": actor_optimizer,
                                    "critic_optimizer": critic_optimizer},
@@ -261,7 +262,8 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
                   evaluate=lambda: evaluate(greedy, config.eval_episodes, config.seed),
                   out=out, run=run, desc=f"{config.algo}_{config.task}",
                   best_policy=BestPolicy(greedy, lambda best: evaluate(
-                      best, config.heldout_episodes, config.seed + HELDOUT_SEED_OFFSET)))
+                      best, config.heldout_episodes,
+                      config.seed + HELDOUT_SEED_OFFSET).returns))
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[LABELS[config.algo]],
                          title=f"{LABELS[config.algo]} on {config.task}, {data.shape[0]} "

@@ -14,12 +14,15 @@ episodes end at the goal or after 999 steps).
 Settings: the first ``init_random_frames`` steps take uniformly random actions, then every
 batch of ``frames_per_batch`` steps is followed by ``updates_per_batch`` gradient updates (one
 per step by default). The policy is NOPG's: one hidden layer of ``hidden`` ReLU units and a
-force ``tanh(f(s))``; TD3 explores with Gaussian noise of std ``exploration_noise`` on it and
-steps its actor, and with it the target networks, every ``policy_delay`` critic updates
-(target-policy smoothing at TorchRL's defaults); SAC's actor is the same network with a second
-head for the scale of a tanh-squashed Gaussian whose mean action ``tanh(loc)`` is evaluated,
-and learns its entropy weight alpha (TorchRL's defaults: alpha 1 at first, target entropy -1).
-The critics are MLPs of ``critic_hidden`` ReLU units on (observation, action). Every
+force ``tanh(f(s))``; TD3 explores with noise on it (``exploration``: Gaussian noise of std
+``exploration_noise``, or TorchRL's Ornstein-Uhlenbeck process ``x += ou_theta (0 - x) ou_dt +
+exploration_noise sqrt(ou_dt) W``, restarted every episode and correlated over about
+``1 / (ou_theta ou_dt)`` steps: forces that keep their sign long enough to build the mountain
+car's swing) and steps its actor, and with it the target networks, every ``policy_delay`` critic
+updates (target-policy smoothing at TorchRL's defaults); SAC's actor is the same network with
+a second head for the scale of a tanh-squashed Gaussian whose mean action ``tanh(loc)`` is
+evaluated, and learns its entropy weight alpha (TorchRL's defaults: alpha 1 at first, target
+entropy -1). The critics are MLPs of ``critic_hidden`` ReLU units on (observation, action). Every
 ``eval_every`` steps the greedy policy is evaluated on ``eval_episodes`` episodes from fixed
 initial states and a checkpoint is written (``--resume`` continues from it). The collector
 starts a new episode at every evaluation: on cart-pole a multiple of 1000 for ``eval_every``
@@ -32,6 +35,9 @@ updates, time) and ``learning_curve.png``. Both methods over seeds, with the swe
 
     python -m pipeline.sweep recipes.online_baselines --seeds 0 1 2 --vary algo=td3,sac \\
         --vary task=cartpole,mountaincar --out runs/online_baselines
+
+and TD3 on the mountain car with correlated noise (``--exploration ou --exploration-noise 0.5
+--ou-dt 0.1``).
 
 Run ``python -m recipes.online_baselines --help`` for every option; ``--preset smoke`` runs in
 well under a minute.
@@ -54,8 +60,14 @@ from tensordict.nn import (
     TensorDictSequential,
 )
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.envs import EnvBase
-from torchrl.modules import MLP, AdditiveGaussianModule, ProbabilisticActor, ValueOperator
+from torchrl.envs import EnvBase, InitTracker
+from torchrl.modules import (
+    MLP,
+    AdditiveGaussianModule,
+    OrnsteinUhlenbeckProcessModule,
+    ProbabilisticActor,
+    ValueOperator,
+)
 from torchrl.modules.distributions import TanhNormal
 from torchrl.objectives import LossModule, SACLoss, SoftUpdate, TD3Loss
 
@@ -95,8 +107,15 @@ class OnlineBaselinesConfig(RecipeConfig):
     gamma: float = param(0.99, "Discount factor.")
     tau: float = param(0.005, "Polyak factor of the target networks, moved after every "
                               "update (TD3: after every actor update).")
-    exploration_noise: float = param(0.1, "TD3: std of the Gaussian noise on the collected "
-                                          "actions (clipped to [-1, 1]).")
+    exploration: Literal["gaussian", "ou"] = param(
+        "gaussian", "TD3: noise on the collected actions, independent Gaussian or a "
+                    "time-correlated Ornstein-Uhlenbeck process (restarted every episode).")
+    exploration_noise: float = param(0.1, "TD3: std of the Gaussian noise, or the OU process's "
+                                          "sigma (actions clipped to [-1, 1]).")
+    ou_theta: float = param(0.15, "TD3 with OU noise: the pull of the noise back to 0 "
+                                  "(TorchRL's default).")
+    ou_dt: float = param(0.01, "TD3 with OU noise: its time step; the noise decorrelates over "
+                               "about 1 / (ou_theta ou_dt) steps (TorchRL's default).")
     policy_delay: int = param(2, "TD3: critic updates per actor update.")
     eval_every: int = param(5_000, "Steps between evaluations and checkpoints.")
     eval_episodes: int = param(5, "Greedy evaluation episodes (fixed initial states).")
@@ -115,6 +134,9 @@ class OnlineBaselinesConfig(RecipeConfig):
         require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
         require(0 < self.tau <= 1, f"tau must be in (0, 1], got {self.tau}")
         require(self.exploration_noise >= 0, "exploration_noise must be >= 0")
+        require(self.ou_theta > 0 and self.ou_dt > 0, "ou_theta and ou_dt must be > 0")
+        require(self.algo == "td3" or self.exploration == "gaussian",
+                "exploration='ou' is TD3's: SAC explores by sampling its own policy")
         require_schedule(self)
 
 
@@ -163,9 +185,13 @@ def _build_td3(config: OnlineBaselinesConfig, env: EnvBase, critic: ValueOperato
     loss.make_value_estimator(gamma=config.gamma)
     optimizers = {"actor": _adam(loss.actor_network_params, config),
                   "critic": _adam(loss.qvalue_network_params, config)}
-    # Constant noise: sigma starts and stays at exploration_noise; actions projected on the spec.
-    noise = AdditiveGaussianModule(env.action_spec, sigma_init=config.exploration_noise,
-                                   sigma_end=config.exploration_noise)
+    # Constant noise (no annealing); actions projected on the spec.
+    noise = (AdditiveGaussianModule(env.action_spec, sigma_init=config.exploration_noise,
+                                    sigma_end=config.exploration_noise)
+             if config.exploration == "gaussian" else
+             OrnsteinUhlenbeckProcessModule(env.action_spec, eps_init=1.0, eps_end=1.0,
+                                            sigma=config.exploration_noise,
+                                            theta=config.ou_theta, dt=config.ou_dt))
 
     def update(sample: TensorDictBase, number: int) -> dict[str, float]:
         loss_qvalue, _ = loss.value_loss(sample)
@@ -222,12 +248,21 @@ def _step(optimizer: torch.optim.Optimizer, loss_value: torch.Tensor) -> None:
     optimizer.step()
 
 
+def training_env(config: OnlineBaselinesConfig) -> EnvBase:
+    """The task's env for the collector, seeded; with the ``is_init`` flag that restarts the
+    OU noise at every episode's first step when TD3 explores with it."""
+    env = make_env(TASK_ENVS[config.task][0], seed=config.seed)
+    if config.exploration == "ou":
+        env.append_transform(InitTracker())
+    return env
+
+
 def train(config: OnlineBaselinesConfig, run: Run) -> pd.DataFrame:
     """Train, evaluate, log and checkpoint; return the metrics table."""
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     env_name, episode_steps = TASK_ENVS[config.task]
-    env = make_env(env_name, seed=config.seed)
+    env = training_env(config)
     eval_env = make_env(env_name)
     agent = build_agent(config, env)
     target_updater = SoftUpdate(agent.loss, tau=config.tau)

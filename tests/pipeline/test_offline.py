@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 from pipeline import offline
 from pipeline.config import Run
+from pipeline.evaluation import Episodes
 from pipeline.offline import gradient_step, train_offline
 
 
@@ -60,7 +61,24 @@ def test_train_offline_logs_each_evaluation_and_the_best_so_far(tmp_path):
     assert list(metrics["eval/return_min"]) == [1.0, 0.0, 5.0]
     assert list(metrics["eval/return_best"]) == [2.0, 2.0, 6.0]
     assert all(math.isfinite(v) and v >= 0 for v in metrics["time/update_s"])
+    assert "eval/length_mean" not in metrics.columns  # returns alone carry no lengths
     assert (tmp_path / "checkpoint.pt").exists()
+
+
+def test_train_offline_logs_the_mean_episode_length_of_an_episodes_record(tmp_path):
+    def episodes(returns, lengths):
+        return Episodes(returns=torch.tensor(returns), discounted_returns=torch.tensor(returns),
+                        lengths=torch.tensor(lengths))
+
+    records = iter([episodes([1.0, 3.0], [999, 70]), episodes([4.0, 6.0], [81, 80])])
+    train_offline(lambda index: {}, objects={}, updates=4, eval_every=2,
+                  evaluate=lambda: next(records), out=tmp_path,
+                  run=Run(config=None, preset="smoke", out=tmp_path, resume=False,
+                          overwrite=False, progress=False))
+    metrics = pd.read_csv(tmp_path / "metrics.csv")
+    assert list(metrics["eval/return_mean"]) == [2.0, 5.0]
+    assert list(metrics["eval/return_best"]) == [2.0, 5.0]
+    assert list(metrics["eval/length_mean"]) == [534.5, 80.5]
 
 
 def test_gradient_step_calls_the_target_hook_with_the_delayed_optimiser():

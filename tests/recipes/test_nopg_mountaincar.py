@@ -6,6 +6,7 @@ from pipeline.config import parse_cli
 from pipeline.datasets import mountaincar_human_demos
 from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
+    demonstration_lengths,
     demonstration_returns,
     reset_states,
     with_training_reward,
@@ -28,6 +29,17 @@ def test_demonstration_returns_match_the_shipped_readme():
     values = torch.tensor(list(returns.values()))
     assert sorted(returns) == list(range(10))
     assert round(values.mean().item(), 1) == 82.4 and round(values.max().item(), 1) == 90.9
+    assert values.max().item() == pytest.approx(nopg_mountaincar.DEMONSTRATOR_BEST, abs=0.05)
+
+
+def test_demonstration_lengths_match_the_shipped_readme():
+    lengths = demonstration_lengths(mountaincar_human_demos())
+    values = torch.tensor(list(lengths.values()), dtype=torch.float64)
+    assert sorted(lengths) == list(range(10))
+    assert (values.min().item(), values.max().item()) == (208, 499)
+    assert values.min().item() == nopg_mountaincar.DEMONSTRATOR_FEWEST_STEPS
+    assert round(values.mean().item(), 1) == nopg_mountaincar.DEMONSTRATOR_MEAN_STEPS
+    assert lengths[4] == 301  # the demonstration of results/nopg_mountaincar_seed3_phase_space
 
 
 def test_time_reward_is_minus_one_per_step_and_leaves_the_demonstrations_alone():
@@ -44,6 +56,8 @@ def test_same_seed_gives_identical_metrics(tmp_path):
     a = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "a")])
     b = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "b")])
     assert_same_metrics(a, b)
+    # an evaluation episode ends at the goal or after 999 steps
+    assert ((a["eval/length_mean"] >= 1) & (a["eval/length_mean"] <= 999)).all()
 
 
 def test_the_policy_input_is_standardised_by_the_demonstrations_only_when_asked(tmp_path):

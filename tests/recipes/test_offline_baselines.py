@@ -99,7 +99,8 @@ def test_same_seed_gives_the_same_metrics(algo, tmp_path):
     first = offline_baselines.main([*argv, "--out", str(tmp_path / "a")])
     second = offline_baselines.main([*argv, "--out", str(tmp_path / "b")])
     assert_same_metrics(first, second)
-    assert {"eval/return_mean", "eval/return_best", "train/loss_actor"} <= set(first.columns)
+    assert {"eval/return_mean", "eval/return_best", "eval/length_mean",
+            "train/loss_actor"} <= set(first.columns)
     assert list(first["eval/return_best"]) == list(first["eval/return_mean"].cummax())
     assert first["eval/best_heldout_return_mean"].notna().tolist() == [False, True]
 
@@ -117,6 +118,8 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
                                       "--eval-episodes", "1", "--out", str(tmp_path)])
     assert list(metrics["step"]) == [20, 40]
     assert metrics["eval/best_heldout_return_mean"].notna().tolist() == [False, True]
+    # an episode ends at the goal or at the 999-step limit
+    assert ((metrics["eval/length_mean"] >= 1) & (metrics["eval/length_mean"] <= 999)).all()
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -3,6 +3,8 @@
 import json
 
 import pytest
+import torch
+from torchrl.collectors import Collector
 
 from pipeline import online
 from pipeline.cartpole import ENV_NAME as CARTPOLE_ENV
@@ -36,9 +38,12 @@ def test_same_seed_gives_identical_metrics(algo, tmp_path):
     assert (tmp_path / "a" / "learning_curve.png").is_file()
 
 
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, monkeypatch):
-    argv = [*SMOKE, "--algo", algo, "--seed", "0"]
+@pytest.mark.parametrize("agent", [
+    ["--algo", "td3"], ["--algo", "sac"],
+    ["--algo", "td3", "--task", "mountaincar", "--exploration", "ou", "--ou-dt", "0.1"],
+])
+def test_resume_after_a_crash_ends_like_an_uninterrupted_run(agent, tmp_path, monkeypatch):
+    argv = [*SMOKE, *agent, "--seed", "0"]
     logged = assert_crash_and_resume_match(online_baselines, argv, tmp_path, monkeypatch,
                                            kill_at_save=2, saver=online)
     # killed at its second checkpoint: the row at 2000 was logged, the run resumes from 1000
@@ -51,6 +56,8 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, mon
     (["--init-random-frames", "505"], "must be a multiple of frames_per_batch"),
     (["--algo", "ddpg"], "invalid choice: 'ddpg'"),
     (["--task", "acrobot"], "invalid choice: 'acrobot'"),
+    (["--algo", "sac", "--exploration", "ou"], "exploration='ou' is TD3's"),
+    (["--exploration", "ou", "--ou-dt", "0"], "ou_theta and ou_dt must be > 0"),
 ])
 def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -90,3 +97,43 @@ def test_td3_moves_its_target_networks_with_the_delayed_actor_and_sac_after_ever
     sac = online_baselines.OnlineBaselinesConfig(algo="sac", policy_delay=3)
     assert online_baselines.build_agent(td3, env).target_every == 3
     assert online_baselines.build_agent(sac, env).target_every == 1
+
+
+def _collected_noise(exploration: str, **fields) -> torch.Tensor:
+    """``[frames]`` behaviour-minus-greedy actions of a fresh TD3 agent on the mountain car."""
+    config = online_baselines.OnlineBaselinesConfig(algo="td3", task="mountaincar",
+                                                    exploration=exploration, **fields)
+    env = online_baselines.training_env(config)
+    torch.manual_seed(0)
+    agent = online_baselines.build_agent(config, env)
+    collector = Collector(env, agent.policy, frames_per_batch=500, total_frames=500,
+                          auto_register_policy_transforms=False)
+    batch = next(iter(collector))
+    collector.shutdown()
+    with torch.no_grad():
+        greedy = agent.greedy(batch.select("observation").clone())["action"]
+    return (batch["action"] - greedy).flatten()
+
+
+def _lag_one_correlation(x: torch.Tensor) -> float:
+    return torch.corrcoef(torch.stack([x[:-1], x[1:]]))[0, 1].item()
+
+
+def test_ou_exploration_noise_is_correlated_in_time_and_gaussian_noise_is_not():
+    # OU with theta dt = 0.015: consecutive noises correlate with 1 - theta dt = 0.985 before
+    # the clipping to [-1, 1]; independent Gaussian noise has none
+    ou = _collected_noise("ou", exploration_noise=0.5, ou_dt=0.1)
+    gaussian = _collected_noise("gaussian", exploration_noise=0.5)
+    assert online_baselines.training_env(
+        online_baselines.OnlineBaselinesConfig(exploration="ou")).reset()["is_init"].all()
+    assert _lag_one_correlation(ou) > 0.9
+    assert abs(_lag_one_correlation(gaussian)) < 0.2
+    assert ou.abs().max() > 0.1 and gaussian.abs().max() > 0.1
+
+
+def test_ou_smoke_run_on_the_mountain_car_is_deterministic(tmp_path):
+    argv = ["--task", "mountaincar", "--exploration", "ou", "--ou-dt", "0.1", "--seed", "0"]
+    a = run(tmp_path / "a", *argv)
+    b = run(tmp_path / "b", *argv)
+    assert list(a["step"]) == [1000, 2000]
+    assert_same_metrics(a, b)
