@@ -67,10 +67,13 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
     assert not (tmp_path / "config.json").exists()
 
 
-@pytest.mark.parametrize("algo", ["td3", "sac"])
-def test_mountaincar_smoke_runs_on_the_gym_task_and_is_deterministic(algo, tmp_path):
-    a = run(tmp_path / "a", "--task", "mountaincar", "--algo", algo, "--seed", "0")
-    b = run(tmp_path / "b", "--task", "mountaincar", "--algo", algo, "--seed", "0")
+@pytest.mark.parametrize("agent", [
+    ["--algo", "td3"], ["--algo", "sac"],
+    ["--algo", "td3", "--exploration", "ou", "--ou-dt", "0.1"],
+])
+def test_mountaincar_smoke_runs_on_the_gym_task_and_is_deterministic(agent, tmp_path):
+    a = run(tmp_path / "a", "--task", "mountaincar", *agent, "--seed", "0")
+    b = run(tmp_path / "b", "--task", "mountaincar", *agent, "--seed", "0")
     assert list(a["step"]) == [1000, 2000]
     assert_same_metrics(a, b)
     config = json.loads((tmp_path / "a" / "config.json").read_text())
@@ -129,11 +132,3 @@ def test_ou_exploration_noise_is_correlated_in_time_and_gaussian_noise_is_not():
     assert _lag_one_correlation(ou) > 0.9
     assert abs(_lag_one_correlation(gaussian)) < 0.2
     assert ou.abs().max() > 0.1 and gaussian.abs().max() > 0.1
-
-
-def test_ou_smoke_run_on_the_mountain_car_is_deterministic(tmp_path):
-    argv = ["--task", "mountaincar", "--exploration", "ou", "--ou-dt", "0.1", "--seed", "0"]
-    a = run(tmp_path / "a", *argv)
-    b = run(tmp_path / "b", *argv)
-    assert list(a["step"]) == [1000, 2000]
-    assert_same_metrics(a, b)
