@@ -45,16 +45,9 @@ Run ``python -m recipes.bench_nopg --help`` for every option; ``--preset smoke``
 
 from __future__ import annotations
 
-import cProfile
-import hashlib
-import io
-import json
 import math
 import os
-import pstats
-import resource
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -65,6 +58,15 @@ from typing import Any, Literal
 import pandas as pd
 import torch
 
+from pipeline.benchmark import (
+    WORKER_FLAG,
+    peak_rss_mib,
+    profile_call,
+    run_worker_process,
+    source_digest,
+    timing_summary,
+    worker_main,
+)
 from pipeline.checkpoint import load_checkpoint, save_checkpoint
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require, write_text_atomic
 from pipeline.logging import CSVLogger, progress
@@ -73,7 +75,6 @@ from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
 RECIPE = "recipes.bench_nopg"
 BENCH_FILE = "bench.csv"
 PLOT_FILE = "bench_nopg.png"
-WORKER_FLAG = "--worker"
 BACKEND_CODES = {"dense": 0, "sparse": 1}
 #: The issue's targets: seconds per update at n (either backend), and at n = 10^5 (sparse) also
 #: the peak memory.
@@ -257,12 +258,6 @@ def worker_spec(config: BenchNOPGConfig, setting: Setting, data: Path,
             "profile_dir": None if profile_dir is None else str(profile_dir)}
 
 
-def peak_rss_mib() -> float:
-    """This process's peak resident memory so far (``ru_maxrss``), in MiB."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes / KiB
-
-
 def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """One setting: preparation, warm-up and timed updates, memory. Returns the figures.
 
@@ -334,21 +329,17 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     after = torch.cat([p.detach().flatten() for p in actor.parameters()])
     rss_peak = peak_rss_mib()
     if spec["profile_dir"] is not None:
-        _profile_one_update(update, Path(spec["profile_dir"]),
-                            f"{spec['backend']}_n{spec['n']}")
+        profile_call(update, Path(spec["profile_dir"]), f"{spec['backend']}_n{spec['n']}")
 
     reached = return_reached(spec, update, actor, spec["warmup"] + len(forward_s))
     update_s = [f + b for f, b in zip(forward_s, backward_s, strict=True)]
-    q25, _, q75 = statistics.quantiles(update_s, n=4, method="inclusive")
     return {
         "code_sha": code,
         "solver_tol": loss.solver_tol, "solver_max_iter": loss.solver_max_iter,
         "torch_threads": torch.get_num_threads(),
         "prepare_s": prepare_s,
         "prepare_cpu_s": prepare_cpu_s,
-        "update_median_s": statistics.median(update_s),
-        "update_q25_s": q25, "update_q75_s": q75, "update_iqr_s": q75 - q25,
-        "update_min_s": min(update_s),
+        **{f"update_{name}_s": value for name, value in timing_summary(update_s).items()},
         "forward_median_s": statistics.median(forward_s),
         "backward_median_s": statistics.median(backward_s),
         "update_cpu_median_s": statistics.median(cpu_s),
@@ -389,10 +380,8 @@ def code_version(nopg_module) -> str:
     The modules change while they are optimised; this tells which version a row measured.
     """
     folder = Path(nopg_module.__file__).parent
-    digest = hashlib.sha256()
-    for name in ("nopg.py", "kernels.py", "linear_solvers.py"):
-        digest.update((folder / name).read_bytes())
-    return digest.hexdigest()[:12]
+    return source_digest([folder / name for name in ("nopg.py", "kernels.py",
+                                                      "linear_solvers.py")])
 
 
 def initial_states_of(spec: dict[str, Any], data) -> torch.Tensor:
@@ -410,66 +399,27 @@ def initial_states_of(spec: dict[str, Any], data) -> torch.Tensor:
     return observations[chosen[: spec["num_initial_states"]]]
 
 
-def _profile_one_update(update, folder: Path, name: str) -> None:
-    """One more update under cProfile, then one under torch.profiler; text reports."""
-    folder.mkdir(parents=True, exist_ok=True)
-    profiler = cProfile.Profile()
-    profiler.enable()
-    update()
-    profiler.disable()
-    text = io.StringIO()
-    stats = pstats.Stats(profiler, stream=text).sort_stats("cumulative")
-    stats.print_stats(40)
-    stats.sort_stats("tottime").print_stats(25)
-    (folder / f"{name}_cprofile.txt").write_text(text.getvalue())
-    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU],
-                                record_shapes=True) as prof:
-        update()
-    table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=30)
-    (folder / f"{name}_torch.txt").write_text(table)
-
-
-def _worker_main(argv: Sequence[str]) -> None:
-    spec_path, result_path = argv
-    spec = json.loads(Path(spec_path).read_text())
-    write_text_atomic(Path(result_path), json.dumps(run_worker(spec)) + "\n")
-
-
 # --------------------------------------------------------------------------- parent
 
 
 def run_setting(config: BenchNOPGConfig, setting: Setting, out: Path) -> dict[str, Any]:
     """Run one setting in a fresh worker process; a failure is recorded, not raised."""
     data = dataset_path(out, config, setting.n)
-    work = out / "workers"
-    work.mkdir(exist_ok=True)
-    stem = f"{setting.index:02d}_{setting.backend}_n{setting.n}"
-    spec_path, result_path = work / f"{stem}.spec.json", work / f"{stem}.result.json"
-    result_path.unlink(missing_ok=True)
     profile_dir = out / "profiles" if config.profile else None
-    write_text_atomic(spec_path, json.dumps(worker_spec(config, setting, data, profile_dir)))
     row: dict[str, Any] = {"setting": setting.index, "task": config.task,
                            "backend": setting.backend, "n": setting.n,
                            "dataset": dataset_source(config, setting.n),
                            "num_neighbours": (config.num_neighbours
                                               if setting.backend == "sparse" else math.nan),
                            "load_avg_1m_before": os.getloadavg()[0]}
-    start = time.perf_counter()
-    try:
-        done = subprocess.run(
-            [sys.executable, "-m", RECIPE, WORKER_FLAG, str(spec_path), str(result_path)],
-            cwd=PROJECT_ROOT, capture_output=True, text=True, timeout=config.worker_timeout_s)
-        error = "" if done.returncode == 0 else (
-            f"exit code {done.returncode}: {done.stderr.strip()[-2000:]}")
-    except subprocess.TimeoutExpired:
-        error = f"timed out after {config.worker_timeout_s:g} s"
-    row["worker_wall_s"] = time.perf_counter() - start
+    outcome = run_worker_process(RECIPE, worker_spec(config, setting, data, profile_dir),
+                                 out / "workers",
+                                 f"{setting.index:02d}_{setting.backend}_n{setting.n}",
+                                 timeout_s=config.worker_timeout_s, cwd=PROJECT_ROOT)
+    row["worker_wall_s"] = outcome.wall_s
     row["load_avg_1m_after"] = os.getloadavg()[0]
-    if not error and result_path.is_file():
-        row.update(json.loads(result_path.read_text()))
-        row["ok"], row["error"] = 1, ""
-    else:
-        row["ok"], row["error"] = 0, error or "the worker wrote no result"
+    row.update(outcome.result or {})
+    row["ok"], row["error"] = int(outcome.result is not None), outcome.error
     row.update(_targets(row))
     return row
 
@@ -610,7 +560,7 @@ def bench(config: BenchNOPGConfig, run: Run) -> pd.DataFrame:
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame | None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == [WORKER_FLAG]:
-        _worker_main(argv[1:])
+        worker_main(argv[1:], run_worker)
         return None
     run = parse_cli(BenchNOPGConfig, PRESETS, argv, description=__doc__,
                     default_out="runs/bench_nopg")

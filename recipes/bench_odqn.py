@@ -38,6 +38,7 @@ from torchrl.objectives import DQNLoss, LossModule
 from modules.bdqn import BDQNLoss
 from modules.ensembles import EnsembleQNetwork
 from modules.odqn import ODQNLoss
+from pipeline.benchmark import timing_summary
 from pipeline.bootstrap import BootstrapMasks
 from pipeline.checkpoint import seed_everything
 from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
@@ -60,8 +61,10 @@ class BenchODQNConfig(RecipeConfig):
     torch_threads: int = param(1, "torch.set_num_threads (0: torch's default).")
 
     def validate(self) -> None:
-        for name in ("num_heads", "hidden", "batch_size", "buffer_size", "repeats"):
+        for name in ("num_heads", "hidden", "batch_size", "buffer_size"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
+        require(self.repeats >= 2, f"repeats must be >= 2 (for the quartiles), got "
+                f"{self.repeats}")
         require(self.num_heads >= 2, f"num_heads must be >= 2 for ODQN, got {self.num_heads}")
         require(self.warmup >= 0 and self.torch_threads >= 0,
                 "warmup and torch_threads must be >= 0")
@@ -144,9 +147,9 @@ def time_updates(config: BenchODQNConfig) -> dict[str, dict[str, float]]:
             times[algo].append(time.perf_counter() - start)
     figures = {}
     for algo, (_, parameters) in updates.items():
-        ms = pd.Series(times[algo]) * 1e3
-        figures[algo] = {"update_ms_median": ms.median(), "update_ms_q25": ms.quantile(0.25),
-                         "update_ms_q75": ms.quantile(0.75), "parameters": parameters}
+        summary = timing_summary([seconds * 1e3 for seconds in times[algo]])
+        figures[algo] = {f"update_ms_{name}": summary[name] for name in ("median", "q25", "q75")}
+        figures[algo]["parameters"] = parameters
     return figures
 
 
