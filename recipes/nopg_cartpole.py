@@ -50,7 +50,6 @@ from dataclasses import dataclass
 from typing import Literal
 
 import pandas as pd
-import torch
 
 from modules.nopg import NOPGLoss
 from modules.policies import nopg_actor
@@ -66,8 +65,8 @@ from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from recipes._nopg import check_nopg_fields, optimise_policy, policy_label
 
 RECIPE = "recipes.nopg_cartpole"
 
@@ -99,15 +98,7 @@ class NOPGCartPoleConfig(RecipeConfig):
     def validate(self) -> None:
         require(self.dataset_size >= 2, f"dataset_size must be >= 2, got {self.dataset_size}")
         require(self.max_angle_deg > 0, f"max_angle_deg must be > 0, got {self.max_angle_deg}")
-        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
-        for name in ("updates", "hidden", "initial_states", "num_neighbours", "policy_samples",
-                     "eval_episodes", "eval_every"):
-            require(getattr(self, name) >= 1, f"{name} must be >= 1")
-        require(self.updates % self.eval_every == 0,
-                f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
-        require(self.lr > 0 and self.action_factor > 0, "lr and action_factor must be > 0")
-        require(len(self.state_factor) == 5 and min(self.state_factor) > 0,
-                f"state_factor needs 5 positive factors, got {self.state_factor}")
+        check_nopg_fields(self, counts=("initial_states", "eval_episodes"), state_dims=5)
 
 
 PRESETS: dict[str, dict] = {
@@ -131,16 +122,13 @@ def train(config: NOPGCartPoleConfig, run: Run) -> pd.DataFrame:
                     state_factor=config.state_factor, action_factor=config.action_factor,
                     backend=config.backend, num_neighbours=config.num_neighbours,
                     policy_samples=config.policy_samples, seed=config.seed)
-    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)
-    update = gradient_step(loss, lambda: data, [(optimizer, 1)],
-                           log_keys=("return_estimate", "solver_residual"))
-    train_offline(update, objects={"loss": loss, "optimizer": optimizer},
-                  updates=config.updates, eval_every=config.eval_every,
-                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=config.eval_episodes,
-                                                   max_steps=EPISODE_STEPS, seed=config.seed),
-                  out=out, run=run, desc="nopg_cartpole")
-    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    optimise_policy(config, loss, actor, data,
+                    evaluate=lambda: evaluate_policy(eval_env, greedy,
+                                                     episodes=config.eval_episodes,
+                                                     max_steps=EPISODE_STEPS, seed=config.seed),
+                    out=out, run=run, desc="nopg_cartpole")
+    label = policy_label(config)
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
                          title=f"{label} on cart-pole balance, {config.dataset_size} "

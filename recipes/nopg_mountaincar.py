@@ -56,8 +56,8 @@ from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import plot_learning_curves
 from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS, GYM_ID
-from pipeline.offline import gradient_step, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from recipes._nopg import check_nopg_fields, optimise_policy, policy_label
 
 RECIPE = "recipes.nopg_mountaincar"
 DEMONSTRATOR_MEAN, DEMONSTRATOR_BEST = 82.4, 90.9  # returns of the ten demonstrations
@@ -95,15 +95,7 @@ class NOPGMountainCarConfig(RecipeConfig):
         require(1 <= self.demonstrations <= HUMAN_DEMOS_EPISODES,
                 f"demonstrations must be in 1-{HUMAN_DEMOS_EPISODES}, got "
                 f"{self.demonstrations}")
-        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
-        for name in ("updates", "hidden", "initial_states", "num_neighbours", "policy_samples",
-                     "eval_episodes", "eval_every"):
-            require(getattr(self, name) >= 1, f"{name} must be >= 1")
-        require(self.updates % self.eval_every == 0,
-                f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
-        require(self.lr > 0 and self.action_factor > 0, "lr and action_factor must be > 0")
-        require(len(self.state_factor) == 2 and min(self.state_factor) > 0,
-                f"state_factor needs 2 positive factors, got {self.state_factor}")
+        check_nopg_fields(self, counts=("initial_states", "eval_episodes"), state_dims=2)
 
 
 PRESETS: dict[str, dict] = {
@@ -172,17 +164,14 @@ def train(config: NOPGMountainCarConfig,
                                stochastic=config.policy == "stochastic",
                                observation_loc=loc, observation_scale=scale)
     loss = make_loss(config, actor)
-    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME)
-    update = gradient_step(loss, lambda: data, [(optimizer, 1)],
-                           log_keys=("return_estimate", "solver_residual"))
-    train_offline(update, objects={"loss": loss, "optimizer": optimizer},
-                  updates=config.updates, eval_every=config.eval_every,
-                  evaluate=lambda: evaluate_episodes(eval_env, greedy,
-                                                     episodes=config.eval_episodes,
-                                                     max_steps=EPISODE_STEPS, seed=config.seed),
-                  out=out, run=run, desc="nopg_mountaincar")
-    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    optimise_policy(config, loss, actor, data,
+                    evaluate=lambda: evaluate_episodes(eval_env, greedy,
+                                                       episodes=config.eval_episodes,
+                                                       max_steps=EPISODE_STEPS,
+                                                       seed=config.seed),
+                    out=out, run=run, desc="nopg_mountaincar")
+    label = policy_label(config)
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
                          title=f"{label} on mountain car, {config.demonstrations} "
@@ -241,7 +230,7 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     lengths = demonstration_lengths(demos)
     used = ", ".join(f"{episode}: {value:.1f} in {lengths[episode]} steps"
                      for episode, value in demonstration_returns(demos).items())
-    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    label = policy_label(config)
     last = metrics.iloc[-1]
     print(f"{label} from {config.demonstrations} demonstration(s) (returns {used}): mean return "
           f"{last['eval/return_mean']:.1f} over {config.eval_episodes} episodes, "

@@ -40,7 +40,6 @@ from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import gradient_step, train_offline
 from pipeline.pendulum import (
     BOTTOM_OBSERVATION,
     ENV_NAME,
@@ -48,6 +47,7 @@ from pipeline.pendulum import (
     pendulum_uniform_grid,
 )
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from recipes._nopg import check_nopg_fields, optimise_policy, policy_label
 
 RECIPE = "recipes.nopg_pendulum"
 EVAL_STEPS = 500
@@ -76,15 +76,9 @@ class NOPGPendulumConfig(RecipeConfig):
     eval_every: int = param(250, "Updates between evaluations and checkpoints.")
 
     def validate(self) -> None:
-        require(0 < self.gamma < 1, f"gamma must be in (0, 1), got {self.gamma}")
-        for name in ("updates", "hidden", "eval_every", "num_neighbours", "policy_samples"):
-            require(getattr(self, name) >= 1, f"{name} must be >= 1")
-        require(self.updates % self.eval_every == 0,
-                f"updates ({self.updates}) must be a multiple of eval_every ({self.eval_every})")
-        require(self.lr > 0 and self.grid_bandwidth_scale > 0 and self.action_factor > 0,
-                "lr, grid_bandwidth_scale and action_factor must be > 0")
-        require(len(self.state_factor) == 3 and min(self.state_factor) > 0,
-                f"state_factor needs 3 positive factors, got {self.state_factor}")
+        check_nopg_fields(self, state_dims=3)
+        require(self.grid_bandwidth_scale > 0,
+                f"grid_bandwidth_scale must be > 0, got {self.grid_bandwidth_scale}")
         require(self.dataset_size >= 2, f"dataset_size must be >= 2, got {self.dataset_size}")
         if self.dataset == "grid":
             # k >= 3 angles: with 2 the grid's two angles coincide and its spacing is 0
@@ -131,17 +125,13 @@ def train(config: NOPGPendulumConfig, run: Run) -> pd.DataFrame:
                     bandwidths=bandwidths, backend=config.backend,
                     num_neighbours=config.num_neighbours, policy_samples=config.policy_samples,
                     seed=config.seed)
-    optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)
     eval_env = make_env(ENV_NAME, max_episode_steps=EVAL_STEPS)
     initial = _portrait_values(loss, data)  # a resumed run's actor still has its initial weights
-    update = gradient_step(loss, lambda: data, [(optimizer, 1)],
-                           log_keys=("return_estimate", "solver_residual"))
-    train_offline(update, objects={"loss": loss, "optimizer": optimizer},
-                  updates=config.updates, eval_every=config.eval_every,
-                  evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=1,
-                                                   max_steps=EVAL_STEPS, seed=config.seed),
-                  out=out, run=run, desc="nopg_pendulum")
-    label = "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
+    optimise_policy(config, loss, actor, data,
+                    evaluate=lambda: evaluate_policy(eval_env, greedy, episodes=1,
+                                                     max_steps=EVAL_STEPS, seed=config.seed),
+                    out=out, run=run, desc="nopg_pendulum")
+    label = policy_label(config)
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[label],
                          title=f"{label} on pendulum, {config.dataset} data, "
