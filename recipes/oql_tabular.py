@@ -64,9 +64,10 @@ from modules.tabular import (
 )
 from pipeline.checkpoint import seed_everything
 from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
-from pipeline.finite_mdp import FiniteMDPEnv, chain_env, frozen_lake_env, taxi_env
+from pipeline.finite_mdp import FiniteMDPEnv
 from pipeline.logging import CSVLogger, plot_learning_curves, progress
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.tabular_tasks import chain_env, frozen_lake_env, taxi_env
 
 RECIPE = "recipes.oql_tabular"
 ALGOS = ("ql", "oiql", "bql", "oql")

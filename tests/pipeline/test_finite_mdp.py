@@ -1,4 +1,5 @@
-"""Tests of pipeline.finite_mdp: the tabular env, value iteration, chain, taxi, frozen lake."""
+"""Tests of pipeline.finite_mdp (the tabular env, value iteration) and pipeline.tabular_tasks
+(chain, taxi, frozen lake)."""
 
 from __future__ import annotations
 
@@ -11,17 +12,16 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import check_env_specs
 
-from pipeline.finite_mdp import (
+from pipeline.finite_mdp import FiniteMDPEnv, value_iteration
+from pipeline.tabular_tasks import (
     CHAIN_LARGE_REWARD,
     CHAIN_SMALL_REWARD,
     TAXI_GOAL_REWARDS,
-    FiniteMDPEnv,
     _tables_from_toy_text,
     chain_env,
     frozen_lake_env,
     taxi_env,
     taxi_state,
-    value_iteration,
 )
 
 CHAIN_LEFT, CHAIN_RIGHT = range(2)

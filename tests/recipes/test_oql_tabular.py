@@ -10,7 +10,7 @@ import torch
 
 from modules.tabular import q_learning
 from pipeline.config import ConfigError
-from pipeline.finite_mdp import chain_env
+from pipeline.tabular_tasks import chain_env
 from recipes import oql_tabular
 
 RIGHT = 1
