@@ -66,13 +66,15 @@ class TabularAgent(ABC):
     The tables from ``first_head`` on are the ordinary heads: one of them, drawn at the start
     of each episode (``head [R]``), acts, and all of them vote in :meth:`greedy_action`, whose
     ties ``eval_generator`` draws (seeded with ``generator.initial_seed() +
-    EVAL_GENERATOR_OFFSET``).
+    EVAL_GENERATOR_OFFSET``). ``head_draw="run"`` draws each run's acting head once, at
+    construction, and keeps it (an ablation of the per-episode draw of Algorithm 3).
     """
 
     first_head: int = 0
 
     def __init__(self, tables: Tensor, *, lr: float = 0.15, gamma: float = 0.99,
-                 epsilon: float = 0.01, generator: torch.Generator) -> None:
+                 epsilon: float = 0.01, head_draw: str = "episode",
+                 generator: torch.Generator) -> None:
         if tables.dim() != 4:
             raise ValueError(f"tables must be [runs, tables, states, actions], got "
                              f"{tuple(tables.shape)}")
@@ -82,6 +84,8 @@ class TabularAgent(ABC):
             raise ValueError(f"gamma must be in [0, 1), got {gamma}")
         if not 0 <= epsilon <= 1:
             raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
+        if head_draw not in ("episode", "run"):
+            raise ValueError(f"head_draw must be 'episode' or 'run', got {head_draw!r}")
         self.tables = tables.to(torch.float64)  # [R, M, S, A]
         self.lr, self.gamma, self.epsilon = lr, gamma, epsilon
         self.generator = generator
@@ -92,6 +96,7 @@ class TabularAgent(ABC):
             raise ValueError(f"{type(self).__name__} needs more than {self.first_head} tables, "
                              f"got {self.tables.shape[1]}")
         self.head = torch.full((self.num_runs,), self.first_head)  # [R] acting head
+        self.head_draw, self._head_drawn = head_draw, False
         self.begin_episode()
 
     @property
@@ -118,7 +123,11 @@ class TabularAgent(ABC):
                 raise ValueError(f"{name} must be in [0, {size}), got {value.tolist()}")
 
     def begin_episode(self, runs: Tensor | None = None) -> None:
-        """Draw the acting head of the runs whose episode starts (bool ``[R]``; all if None)."""
+        """Draw the acting head of the runs whose episode starts (bool ``[R]``; all if None);
+        with ``head_draw="run"`` only the first call draws."""
+        if self.head_draw == "run" and self._head_drawn:
+            return
+        self._head_drawn = True
         drawn = self.first_head + torch.randint(self.tables.shape[1] - self.first_head,
                                                 (self.num_runs,), generator=self.generator)
         self.head = drawn if runs is None else torch.where(runs, drawn, self.head)

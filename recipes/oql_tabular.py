@@ -89,6 +89,9 @@ class OQLTabularConfig(RecipeConfig):
     epsilon: float = param(0.01, "Epsilon of the epsilon-greedy behaviour (Table D.1).")
     num_tables: int = param(10, "Tables of BQL and OQL (OQL: Q_E and 9 ordinary heads).")
     eta: float = param(OQL_ETA, "OQL's optimism temperature.")
+    head_draw: Literal["episode", "run"] = param(
+        "episode", "BQL and OQL: draw the acting head at each episode's start (Algorithm 3) "
+                   "or once per run (an ablation).")
     eval_every: int = param(1_000, "Steps between greedy evaluations.")
     eval_episodes: int = param(1, "Greedy episodes per run and evaluation.")
 
@@ -138,9 +141,10 @@ def make_agent(algo: str, config: OQLTabularConfig, env: FiniteMDPEnv,
     if algo == "oiql":
         return optimistic_init_q_learning(*sizes, init_value=MAX_REWARD[config.env], **common)
     if algo == "bql":
-        return bootstrapped_q_learning(*sizes, num_tables=config.num_tables, **common)
+        return bootstrapped_q_learning(*sizes, num_tables=config.num_tables,
+                                       head_draw=config.head_draw, **common)
     return optimistic_q_learning(*sizes, num_tables=config.num_tables, eta=config.eta,
-                                 **common)
+                                 head_draw=config.head_draw, **common)
 
 
 class Learner:

@@ -164,6 +164,23 @@ def test_heads_act_per_episode_and_oql_acts_optimistically() -> None:
     assert seen_heads == {1, 2}  # Q_E never acts alone
 
 
+@pytest.mark.parametrize("factory", [bootstrapped_q_learning, optimistic_q_learning])
+def test_head_draw_run_keeps_each_runs_first_head(factory) -> None:
+    per_run = factory(1, 2, num_tables=10, runs=16, seed=3, head_draw="run")
+    per_episode = factory(1, 2, num_tables=10, runs=16, seed=3)
+    first = per_run.head.clone()
+    assert torch.equal(first, per_episode.head)  # the same first draw
+    episode_heads = [first]
+    for _ in range(10):
+        per_run.begin_episode()
+        per_episode.begin_episode()
+        episode_heads.append(per_episode.head.clone())
+        assert torch.equal(per_run.head, first)
+    assert (torch.stack(episode_heads) != first).any(0).all()  # every run switched heads
+    with pytest.raises(ValueError, match="head_draw must be 'episode' or 'run'"):
+        factory(1, 2, num_tables=3, head_draw="step")
+
+
 def test_majority_vote_of_the_ordinary_heads() -> None:
     q = t([[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 3.0, 0.0]]])  # heads vote 0, 1, 1
     assert majority_vote(q, torch.Generator().manual_seed(0)).tolist() == [1]
