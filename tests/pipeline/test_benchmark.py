@@ -3,6 +3,8 @@ fresh-process worker protocol."""
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -34,11 +36,15 @@ def test_timing_summary_of_known_values():
 
 
 def test_peak_rss_grows_with_a_large_allocation():
-    before = peak_rss_mib()
-    block = np.ones(64 * 2**20 // 8)  # 64 MiB touched
-    after = peak_rss_mib()
-    assert block.sum() > 0
-    assert before > 0 and after >= before + 32
+    # in a fresh process: in this one, earlier tests may have set a peak above any new block
+    code = ("import numpy as np; from pipeline.benchmark import peak_rss_mib; "
+            "before = peak_rss_mib(); block = np.ones(64 * 2**20 // 8); "  # 64 MiB touched
+            "print(before, peak_rss_mib(), block.sum() > 0)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=PROJECT_ROOT, capture_output=True,
+                          text=True, check=True)
+    before, after, touched = done.stdout.split()
+    assert touched == "True" and 0 < float(before) and float(after) >= float(before) + 32
+    assert peak_rss_mib() > 0
 
 
 def test_source_digest_follows_the_contents(tmp_path):
