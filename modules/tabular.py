@@ -23,6 +23,9 @@ or ``act`` takes one transition or state per run (tensors of shape ``[R]``).
   thesis's OQL always acts optimistically).
   Because the ordinary heads share their target, the ``n``-th central moment of an updated
   cell across them is multiplied by exactly ``(1 - alpha)^n`` (Theorem 9, eq. 7.12).
+  ``ordinary_target="own"`` (an ablation) moves each ordinary head towards its own
+  ``r + gamma max_a' Q~_k(s', a')`` instead, the form of the deep loss (eq. 7.13); Theorem 9
+  then no longer holds.
 
 Behaviour is epsilon-greedy (``epsilon = 0.01``), step size ``alpha = 0.15`` (Table D.1);
 ties between actions are broken uniformly at random. ``greedy_action`` (evaluation) takes
@@ -193,9 +196,13 @@ class OptimisticQLearning(TabularAgent):
 
     first_head = 1
 
-    def __init__(self, tables: Tensor, *, eta: float = OQL_ETA, **kwargs) -> None:
+    def __init__(self, tables: Tensor, *, eta: float = OQL_ETA,
+                 ordinary_target: str = "shared", **kwargs) -> None:
         super().__init__(tables, **kwargs)
-        self.eta = eta
+        if ordinary_target not in ("shared", "own"):
+            raise ValueError(f"ordinary_target must be 'shared' or 'own', got "
+                             f"{ordinary_target!r}")
+        self.eta, self.ordinary_target = eta, ordinary_target
 
     def behaviour_values(self, state: Tensor) -> Tensor:
         q = self.tables[self._runs, :, state]  # [R, M, A]
@@ -203,8 +210,11 @@ class OptimisticQLearning(TabularAgent):
 
     def targets(self, reward: Tensor, next_q: Tensor, discount: Tensor) -> Tensor:
         ordinary, exploration = next_q[:, 1:], next_q[:, 0]  # [R, M-1, A], [R, A]
-        unbiased = reward + discount * ordinary.amax(-1).mean(-1)  # [R] eq. 7.9
         bonus = exploration_target(ordinary, exploration, discount, self.eta)  # [R]
+        if self.ordinary_target == "own":
+            own = reward.unsqueeze(-1) + discount.unsqueeze(-1) * ordinary.amax(-1)  # [R, M-1]
+            return torch.cat([bonus.unsqueeze(-1), own], dim=-1)
+        unbiased = reward + discount * ordinary.amax(-1).mean(-1)  # [R] eq. 7.9
         return torch.cat([bonus.unsqueeze(-1),
                           unbiased.unsqueeze(-1).expand(-1, ordinary.shape[1])], dim=-1)
 
@@ -235,13 +245,14 @@ def bootstrapped_q_learning(num_states: int, num_actions: int, *, num_tables: in
 
 
 def optimistic_q_learning(num_states: int, num_actions: int, *, num_tables: int = 10,
-                          eta: float = OQL_ETA, runs: int = 1, seed: int = 0,
-                          **kwargs) -> OptimisticQLearning:
+                          eta: float = OQL_ETA, ordinary_target: str = "shared", runs: int = 1,
+                          seed: int = 0, **kwargs) -> OptimisticQLearning:
     """OQL: ``Q_E`` (table 0) at 0 and ``num_tables - 1`` ordinary heads from ``N(0, 2^2)``."""
     generator = torch.Generator().manual_seed(seed)
     tables = _normal_tables(runs, num_tables, num_states, num_actions, generator)
     tables[:, 0] = 0.0
-    return OptimisticQLearning(tables, eta=eta, generator=generator, **kwargs)
+    return OptimisticQLearning(tables, eta=eta, ordinary_target=ordinary_target,
+                               generator=generator, **kwargs)
 
 
 def majority_vote(q: Tensor, generator: torch.Generator) -> Tensor:

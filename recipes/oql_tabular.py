@@ -92,6 +92,9 @@ class OQLTabularConfig(RecipeConfig):
     head_draw: Literal["episode", "run"] = param(
         "episode", "BQL and OQL: draw the acting head at each episode's start (Algorithm 3) "
                    "or once per run (an ablation).")
+    ordinary_target: Literal["shared", "own"] = param(
+        "shared", "OQL's ordinary heads: the shared ensemble target of eq. 7.9, or each its "
+                  "own max as in eq. 7.13 (an ablation).")
     eval_every: int = param(1_000, "Steps between greedy evaluations.")
     eval_episodes: int = param(1, "Greedy episodes per run and evaluation.")
 
@@ -144,6 +147,7 @@ def make_agent(algo: str, config: OQLTabularConfig, env: FiniteMDPEnv,
         return bootstrapped_q_learning(*sizes, num_tables=config.num_tables,
                                        head_draw=config.head_draw, **common)
     return optimistic_q_learning(*sizes, num_tables=config.num_tables, eta=config.eta,
+                                 ordinary_target=config.ordinary_target,
                                  head_draw=config.head_draw, **common)
 
 

@@ -74,6 +74,22 @@ def test_oql_update_hand_computed() -> None:
     assert torch.equal(agent.tables[0][:, untouched], tables[0][:, untouched])
 
 
+def test_oql_with_own_ordinary_targets_hand_computed() -> None:
+    agent = OptimisticQLearning(_oql_tables(), eta=1.0, lr=0.5, gamma=0.5,
+                                ordinary_target="own",
+                                generator=torch.Generator().manual_seed(0))
+    agent.update(one(0), one(0), t([2.0]), one(1), torch.tensor([False]))
+    # each ordinary head on r + gamma max_a Q~_k(1, a): 2 + 0.5 * 1 = 2.5 and 2 + 0.5 * 4 = 4;
+    # Q_E's target is the shared one of test_oql_update_hand_computed
+    q_e_target = math.log((math.exp(0.5) + math.exp(2.25)) / 2) - 1.25
+    torch.testing.assert_close(agent.tables[0, :, 0, 0],
+                               t([0.5 * 0.8 + 0.5 * q_e_target, 0.5 * 1.0 + 0.5 * 2.5,
+                                  0.5 * 3.0 + 0.5 * 4.0]), rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="ordinary_target must be 'shared' or 'own'"):
+        OptimisticQLearning(_oql_tables(), ordinary_target="mean",
+                            generator=torch.Generator().manual_seed(0))
+
+
 def test_oql_terminal_transition_bootstraps_neither_target() -> None:
     # run 0 terminates, run 1 does not; both runs hold the same tables and transition
     tables = _oql_tables().expand(2, -1, -1, -1).clone()
