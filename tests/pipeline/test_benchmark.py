@@ -36,9 +36,10 @@ def test_timing_summary_of_known_values():
 
 
 def test_peak_rss_grows_with_a_large_allocation():
-    # in a fresh process: in this one, earlier tests may have set a peak above any new block
+    # in a fresh process, with a block larger than the whole peak so far (the imports' peak
+    # can sit well above the resident memory after them): the peak must rise past it
     code = ("import numpy as np; from pipeline.benchmark import peak_rss_mib; "
-            "before = peak_rss_mib(); block = np.ones(64 * 2**20 // 8); "  # 64 MiB touched
+            "before = peak_rss_mib(); block = np.ones(int((before + 64) * 2**20) // 8); "
             "print(before, peak_rss_mib(), block.sum() > 0)")
     done = subprocess.run([sys.executable, "-c", code], cwd=PROJECT_ROOT, capture_output=True,
                           text=True, check=True)
