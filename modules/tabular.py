@@ -99,8 +99,8 @@ class TabularAgent(ABC):
             raise ValueError(f"{type(self).__name__} needs more than {self.first_head} tables, "
                              f"got {self.tables.shape[1]}")
         self.head = torch.full((self.num_runs,), self.first_head)  # [R] acting head
-        self.head_draw, self._head_drawn = head_draw, False
-        self.begin_episode()
+        self.head_draw = head_draw
+        self._draw_heads(None)
 
     @property
     def num_runs(self) -> int:
@@ -127,10 +127,11 @@ class TabularAgent(ABC):
 
     def begin_episode(self, runs: Tensor | None = None) -> None:
         """Draw the acting head of the runs whose episode starts (bool ``[R]``; all if None);
-        with ``head_draw="run"`` only the first call draws."""
-        if self.head_draw == "run" and self._head_drawn:
-            return
-        self._head_drawn = True
+        with ``head_draw="run"`` the heads drawn at construction are kept."""
+        if self.head_draw == "episode":
+            self._draw_heads(runs)
+
+    def _draw_heads(self, runs: Tensor | None) -> None:
         drawn = self.first_head + torch.randint(self.tables.shape[1] - self.first_head,
                                                 (self.num_runs,), generator=self.generator)
         self.head = drawn if runs is None else torch.where(runs, drawn, self.head)
