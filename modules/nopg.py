@@ -47,7 +47,6 @@ Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -60,7 +59,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from modules.kernels import check_bandwidth, cross_validated_bandwidth, scaled_sq_distances
-from modules.linear_solvers import bicgstab
+from modules.linear_solvers import CSRPattern, solve_identity_minus
 
 
 @dataclass(frozen=True)
@@ -106,7 +105,7 @@ class _Problem:
     support_actions: torch.Tensor  # [m, k, da] the neighbours' actions (sparse) or [n, da]
     log_psi: torch.Tensor  # [m, k] or [m, n] unnormalised log state kernel
     p_columns: torch.Tensor | None  # [n, w = M k] the columns of P's entries (sparse backend)
-    p_pattern: _CSRPattern | None = None  # their CSR structure, built when first needed
+    p_pattern: CSRPattern | None = None  # their CSR structure, built when first needed
 
 
 class NOPGLoss(LossModule):
@@ -417,7 +416,7 @@ class NOPGLoss(LossModule):
             # nothing to drop but exact zeros (wide action kernels, terminal rows): the cached
             # structure of every candidate entry
             if problem.p_pattern is None:
-                problem.p_pattern = _CSRPattern.from_entries(
+                problem.p_pattern = CSRPattern.from_entries(
                     torch.arange(n).repeat_interleave(width), problem.p_columns.flatten(), n)
             q, mu, residual, iterations = self._bicgstab_pair(
                 problem.p_pattern.matrices(flat), problem.rewards, eps0, self._warm_start)
@@ -432,7 +431,7 @@ class NOPGLoss(LossModule):
         position = torch.full((n,), -1, dtype=torch.long)
         position[index] = torch.arange(index.shape[0])
         in_a = active[rows]  # [e] entries in the rows of A (their columns all are)
-        pattern = _CSRPattern.from_entries(position[rows[in_a]], position[columns[in_a]],
+        pattern = CSRPattern.from_entries(position[rows[in_a]], position[columns[in_a]],
                                            index.shape[0])
         warm_start = None if self._warm_start is None else tuple(x[index]
                                                                  for x in self._warm_start)
@@ -449,65 +448,12 @@ class NOPGLoss(LossModule):
                        eps0: torch.Tensor, warm_start: tuple[torch.Tensor, ...] | None
                        ) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
         """``(I - P) q = r`` and ``(I - P^T) mu = eps_0`` from ``matrices = (P, P^T)``."""
-        results = []
-        for k, (matrix, b) in enumerate(zip(matrices, (r, eps0), strict=True)):
-            def matvec(x, matrix=matrix):
-                return torch.addmv(x, matrix, x, alpha=-1)  # x - P x
-
-            x0 = None if warm_start is None else _scaled_warm_start(matvec, b, warm_start[k])
-            results.append(bicgstab(matvec, b, x0=x0, tol=self.solver_tol,
-                                    max_iter=self.solver_max_iter))
+        results = [solve_identity_minus(matrix, b, tol=self.solver_tol,
+                                        max_iter=self.solver_max_iter,
+                                        x_previous=None if warm_start is None else warm_start[k])
+                   for k, (matrix, b) in enumerate(zip(matrices, (r, eps0), strict=True))]
         return (results[0].x, results[1].x, max(result.relative_residual for result in results),
                 tuple(result.iterations for result in results))
-
-
-@dataclass(frozen=True)
-class _CSRPattern:
-    """Where the entries of a square matrix M and of M^T sit, as CSR indices.
-
-    Built from the entries' rows (ascending) and columns; ``order`` lists M's entries in the
-    row-major order of M^T, so both CSR matrices are rebuilt from M's values alone. Indices are
-    int32: torch's CSR product converts int64 ones on every call.
-    """
-
-    size: int
-    crow: torch.Tensor  # [size + 1] int32
-    columns: torch.Tensor  # [e] int32
-    crow_t: torch.Tensor  # [size + 1] int32
-    columns_t: torch.Tensor  # [e] int32: the row of each entry, in the order of M^T
-    order: torch.Tensor  # [e]
-
-    @classmethod
-    def from_entries(cls, rows: torch.Tensor, columns: torch.Tensor, size: int) -> _CSRPattern:
-        order = torch.argsort(columns, stable=True)  # [e]
-        return cls(size=size, crow=_crow(rows, size), columns=columns.to(torch.int32),
-                   crow_t=_crow(columns, size), columns_t=rows[order].to(torch.int32),
-                   order=order)
-
-    def matrices(self, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """M and M^T (CSR) for M with entries ``values [e]`` (in the given order)."""
-        shape = (self.size, self.size)
-        with warnings.catch_warnings():  # torch calls its CSR support "beta", once per process
-            warnings.simplefilter("ignore", UserWarning)
-            return (torch.sparse_csr_tensor(self.crow, self.columns, values, shape,
-                                            check_invariants=False),
-                    torch.sparse_csr_tensor(self.crow_t, self.columns_t, values[self.order],
-                                            shape, check_invariants=False))
-
-
-def _crow(rows: torch.Tensor, size: int) -> torch.Tensor:
-    """CSR row pointers ``[size + 1]`` (int32) from the row of each entry."""
-    counts = torch.bincount(rows, minlength=size)  # [size]
-    return torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)]).to(torch.int32)
-
-
-def _scaled_warm_start(matvec, b: torch.Tensor, x_previous: torch.Tensor) -> torch.Tensor | None:
-    """The multiple ``c x_previous`` of the last update's solution closest to solving
-    ``A x = b`` in the least-squares sense: its residual is never above that of zero, which a
-    policy that moved a lot would otherwise give the unscaled warm start."""
-    a_x = matvec(x_previous)
-    a_x_sq = torch.dot(a_x, a_x)
-    return x_previous * (torch.dot(a_x, b) / a_x_sq) if a_x_sq > 0 else None
 
 
 def _log_action_kernel(policy_action: torch.Tensor, support_actions: torch.Tensor,

@@ -1,7 +1,13 @@
 import pytest
 import torch
 
-from modules.linear_solvers import SolverError, bicgstab
+from modules.linear_solvers import (
+    CSRPattern,
+    SolverError,
+    bicgstab,
+    scaled_warm_start,
+    solve_identity_minus,
+)
 
 
 def substochastic_system(n: int, gamma: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -49,3 +55,51 @@ def test_breakdown_of_a_sparse_right_hand_side_restarts_instead_of_failing():
     b[0] = 1.0
     result = bicgstab(lambda x: lam @ x, b, tol=1e-12)
     torch.testing.assert_close(result.x, torch.linalg.solve(lam, b), rtol=1e-10, atol=1e-12)
+
+
+def test_scaled_warm_start_is_never_worse_than_zero():
+    lam, b = substochastic_system(30, 0.9, seed=21)
+    far = 50 * torch.randn(30, generator=torch.Generator().manual_seed(22), dtype=torch.float64)
+    x0 = scaled_warm_start(lambda x: lam @ x, b, far)  # a poor previous solution, rescaled
+    assert torch.linalg.vector_norm(b - lam @ x0) <= torch.linalg.vector_norm(b)
+    assert torch.linalg.vector_norm(b - lam @ far) > torch.linalg.vector_norm(b)
+    exact = torch.linalg.solve(lam, b)
+    torch.testing.assert_close(scaled_warm_start(lambda x: lam @ x, b, exact), exact)
+    assert scaled_warm_start(lambda x: lam @ x, b, torch.zeros(30, dtype=torch.float64)) is None
+
+
+def test_csr_pattern_rebuilds_the_matrix_and_its_transpose_from_values():
+    # M [4, 4] with entries (0,1)=1, (0,3)=2, (2,0)=3, (2,1)=4, (3,3)=5 (row 1 empty)
+    rows = torch.tensor([0, 0, 2, 2, 3])
+    columns = torch.tensor([1, 3, 0, 1, 3])
+    values = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64)
+    dense = torch.zeros(4, 4, dtype=torch.float64)
+    dense[rows, columns] = values
+    pattern = CSRPattern.from_entries(rows, columns, 4)
+    matrix, transposed = pattern.matrices(values)
+    assert torch.equal(matrix.to_dense(), dense)
+    assert torch.equal(transposed.to_dense(), dense.T)
+    again, again_t = pattern.matrices(2 * values)  # new values, same structure
+    assert torch.equal(again.to_dense(), 2 * dense)
+    assert torch.equal(again_t.to_dense(), 2 * dense.T)
+
+
+def test_csr_pattern_refuses_unsorted_rows_and_mismatched_entries():
+    with pytest.raises(ValueError, match="ascending"):
+        CSRPattern.from_entries(torch.tensor([1, 0]), torch.tensor([0, 1]), 2)
+    with pytest.raises(ValueError, match="same length"):
+        CSRPattern.from_entries(torch.tensor([0, 1]), torch.tensor([0]), 2)
+
+
+@pytest.mark.parametrize("layout", ["dense", "csr"])
+def test_solve_identity_minus_solves_with_and_without_a_warm_start(layout):
+    lam, b = substochastic_system(25, 0.9, seed=5)
+    p = torch.eye(25, dtype=torch.float64) - lam
+    matrix = p if layout == "dense" else p.to_sparse_csr()
+    exact = torch.linalg.solve(lam, b)
+    cold = solve_identity_minus(matrix, b, tol=1e-12)
+    torch.testing.assert_close(cold.x, exact, rtol=1e-9, atol=1e-9)
+    assert cold.iterations > 0
+    assert solve_identity_minus(matrix, b, x_previous=exact, tol=1e-10).iterations == 0
+    halved = solve_identity_minus(matrix, b, x_previous=exact / 2, tol=1e-10)  # rescaled to exact
+    assert halved.iterations == 0

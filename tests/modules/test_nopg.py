@@ -543,18 +543,3 @@ def test_sparse_neighbours_are_the_nearest_under_the_state_kernel():
     expected = torch.topk(sq, 7, dim=1, largest=False).indices.sort(dim=1).values
     assert torch.equal(problem.neighbours, expected)
     torch.testing.assert_close(problem.log_psi, -0.5 * sq.gather(1, problem.neighbours))
-
-
-def test_scaled_warm_start_is_never_worse_than_zero():
-    from modules.nopg import _scaled_warm_start
-
-    generator = torch.Generator().manual_seed(21)
-    lam = torch.eye(30, dtype=F64) - 0.9 * torch.rand(30, 30, generator=generator,
-                                                      dtype=F64) / 30
-    b = torch.randn(30, generator=generator, dtype=F64)
-    far = 50 * torch.randn(30, generator=generator, dtype=F64)  # a poor previous solution
-    x0 = _scaled_warm_start(lambda x: lam @ x, b, far)
-    assert torch.linalg.vector_norm(b - lam @ x0) <= torch.linalg.vector_norm(b)
-    assert torch.linalg.vector_norm(b - lam @ far) > torch.linalg.vector_norm(b)
-    exact = torch.linalg.solve(lam, b)
-    torch.testing.assert_close(_scaled_warm_start(lambda x: lam @ x, b, exact), exact)

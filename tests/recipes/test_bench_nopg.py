@@ -6,8 +6,6 @@ import pandas as pd
 import pytest
 import torch
 
-import modules.linear_solvers
-import modules.nopg
 from pipeline.config import ConfigError, apply_preset
 from recipes import bench_nopg
 
@@ -64,7 +62,6 @@ def test_worker_times_real_updates_that_run_the_backward(tmp_path, monkeypatch, 
         assert result["bicgstab_iters_q"] >= 0 and result["bicgstab_iters_mu"] >= 0  # counted
     else:
         assert math.isnan(result["bicgstab_iters_q"])
-    assert modules.nopg.bicgstab is modules.linear_solvers.bicgstab  # the counter is removed
 
 
 def test_resume_skips_the_settings_already_done(tmp_path, monkeypatch):
