@@ -26,7 +26,7 @@ from typing import TypeVar, overload
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, Composite, OneHot, TensorSpec, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, OneHot, TensorSpec, Unbounded
 from torchrl.envs import (
     Compose,
     DMControlEnv,
@@ -74,6 +74,25 @@ _REGISTRY: dict[str, Callable[..., EnvBase]] = {}
 
 class UnknownEnvironmentError(ValueError):
     """Raised by :func:`make_env` for a name that neither a backend nor a registration knows."""
+
+
+def episode_end_spec(shape: tuple[int, ...] = (), device: str | torch.device | None = None
+                     ) -> Composite:
+    """The done spec of an env of batch ``shape``: boolean ``done``, ``terminated`` and
+    ``truncated`` entries ``[*shape, 1]``, as TorchRL's own envs have them."""
+    return Composite(
+        {key: Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=device)
+         for key in ("done", "terminated", "truncated")},
+        shape=shape, device=device)
+
+
+def seed_generator(generator: torch.Generator, seed: int | None) -> None:
+    """Seed ``generator`` with ``seed``, or from the system's entropy for ``None`` (an env's
+    ``_set_seed``)."""
+    if seed is None:
+        generator.seed()
+    else:
+        generator.manual_seed(seed)
 
 
 def known_envs() -> list[str]:

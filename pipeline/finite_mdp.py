@@ -18,6 +18,8 @@ from torch import Tensor
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from pipeline.envs import episode_end_spec, seed_generator
+
 __all__ = ["FiniteMDPEnv", "value_iteration"]
 
 #: Tolerance on the sums of probability vectors.
@@ -127,19 +129,10 @@ class FiniteMDPEnv(EnvBase):
         )
         self.action_spec = Categorical(n=self.num_actions, shape=shape)
         self.reward_spec = Unbounded(shape=(*shape, 1), dtype=torch.float32)
-        self.done_spec = Composite(
-            {
-                key: Categorical(2, shape=(*shape, 1), dtype=torch.bool)
-                for key in ("done", "terminated", "truncated")
-            },
-            shape=shape,
-        )
+        self.done_spec = episode_end_spec(tuple(shape))
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            self._generator.seed()
-        else:
-            self._generator.manual_seed(seed)
+        seed_generator(self._generator, seed)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         restart = torch.ones(self.batch_size, dtype=torch.bool)  # [*B]

@@ -63,10 +63,10 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from pipeline.envs import register_env
+from pipeline.envs import episode_end_spec, register_env, seed_generator
 
 __all__ = [
     "OFF_POLICY_THETA",
@@ -508,19 +508,10 @@ class LQGEnv(EnvBase):
         )
         self.action_spec = Unbounded(shape=(d,), dtype=f64, device=dev)
         self.reward_spec = Unbounded(shape=(1,), dtype=f64, device=dev)
-        self.done_spec = Composite(
-            {
-                key: Categorical(2, shape=(1,), dtype=torch.bool, device=dev)
-                for key in ("done", "terminated", "truncated")
-            },
-            device=dev,
-        )
+        self.done_spec = episode_end_spec(device=dev)
 
     def _set_seed(self, seed: int | None) -> None:
-        if seed is None:
-            self._generator.seed()
-        else:
-            self._generator.manual_seed(seed)
+        seed_generator(self._generator, seed)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         noise = torch.randn(self.params.state_dim, generator=self._generator, dtype=torch.float64)

@@ -12,9 +12,11 @@ from pipeline.envs import (
     KNOWN_ENVS,
     DiscreteActions,
     UnknownEnvironmentError,
+    episode_end_spec,
     known_envs,
     make_env,
     register_env,
+    seed_generator,
     unregister_env,
 )
 
@@ -241,3 +243,22 @@ def test_same_seed_same_rollout(name: str) -> None:
     for key in [("next", "observation"), ("next", "reward")]:
         assert torch.equal(first[key], again[key])
     assert not torch.equal(first["next", "observation"], other["next", "observation"])
+
+
+def test_episode_end_spec_has_the_three_boolean_flags_per_batch_element():
+    spec = episode_end_spec((4,))
+    assert sorted(spec.keys()) == ["done", "terminated", "truncated"]
+    assert spec.shape == torch.Size([4])
+    for key in ("done", "terminated", "truncated"):
+        assert spec[key].shape == torch.Size([4, 1]) and spec[key].dtype == torch.bool
+    assert episode_end_spec()["done"].shape == torch.Size([1])
+
+
+def test_seed_generator_repeats_a_seed_and_draws_fresh_without_one():
+    generator = torch.Generator()
+    seed_generator(generator, 7)
+    first = torch.rand(3, generator=generator)
+    seed_generator(generator, 7)
+    assert torch.equal(torch.rand(3, generator=generator), first)
+    seed_generator(generator, None)
+    assert not torch.equal(torch.rand(3, generator=generator), first)
