@@ -32,10 +32,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from pipeline.errors import InputError
+
 C = TypeVar("C", bound="RecipeConfig")
 
+# numpy, Gymnasium and dm_control take seeds in [0, 2**32); recipes add offsets to the seed
+MAX_SEED = 2**31 - 1
 
-class ConfigError(ValueError):
+
+class ConfigError(InputError):
     """An invalid or impossible configuration."""
 
 
@@ -62,6 +67,7 @@ class RecipeConfig:
         hints = typing.get_type_hints(type(self))
         for f in dataclasses.fields(self):
             _check_type(f.name, getattr(self, f.name), hints[f.name])
+        require(0 <= self.seed <= MAX_SEED, f"seed must be in [0, {MAX_SEED}], got {self.seed}")
         self.validate()
 
     def validate(self) -> None:
@@ -135,9 +141,10 @@ def build_parser(cls: type[RecipeConfig], presets: Mapping[str, Mapping[str, Any
                      help="output folder: metrics.csv, config.json, plots, checkpoints "
                           "(default: %(default)s)")
     run.add_argument("--resume", action="store_true",
-                     help="continue the run in --out from its last checkpoint")
+                     help="continue the run in --out from its last checkpoint (a recipe "
+                          "that writes none says so and refuses)")
     run.add_argument("--overwrite", action="store_true",
-                     help="start over in an --out folder that already holds a run")
+                     help="start over in an --out folder that already holds results")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     fields = parser.add_argument_group(f"config ({cls.__name__})")
     hints = typing.get_type_hints(cls)

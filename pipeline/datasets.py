@@ -45,6 +45,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
+from pipeline.errors import InputError
+
 __all__ = [
     "REQUIRED_KEYS",
     "DatasetError",
@@ -91,7 +93,7 @@ HUMAN_DEMOS_PATH = Path(__file__).resolve().parent / "data" / "mountaincar_human
 HUMAN_DEMOS_EPISODES = 10
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """A dataset that does not follow the format of :mod:`pipeline.datasets`."""
 
 
@@ -338,19 +340,38 @@ def load_npz(path: str | os.PathLike[str]) -> TensorDict:
 
     Raises:
         FileNotFoundError: if there is no file at ``path``.
-        DatasetError: for missing or unknown arrays, arrays of different lengths (each named
-            with its length), bad shapes, NaN or inf, and every problem
+        DatasetError: for a file that is not an ``.npz`` archive, missing or unknown arrays,
+            arrays of objects, strings or other non-numbers, arrays of different lengths (each
+            named with its length), bad shapes, NaN or inf, and every problem
             :func:`validate_dataset` refuses; the message starts with ``path``.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no .npz file at {path}")
-    with np.load(path, allow_pickle=False) as npz:
-        arrays = {name: npz[name] for name in npz.files}
     try:
-        return validate_dataset(_dataset_from_arrays(arrays))
+        return validate_dataset(_dataset_from_arrays(_read_npz(path)))
     except DatasetError as err:
         raise DatasetError(f"{path}: {err}") from err
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of the archive at ``path``, refusing other files and object arrays."""
+    try:
+        loaded = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:  # not NumPy's format (numpy guesses pickle)
+        raise DatasetError(f"not a NumPy .npz archive ({err})") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+        raise DatasetError("holds a single array (a .npy file), not an .npz archive of named "
+                           "arrays (save with np.savez(path, observation=..., ...))")
+    with loaded as npz:
+        arrays = {}
+        for name in npz.files:
+            try:
+                arrays[name] = npz[name]
+            except ValueError:  # numpy refuses object arrays without allow_pickle
+                raise DatasetError(f"the array {name!r} holds Python objects (dtype object); "
+                                   "store plain numeric arrays") from None
+    return arrays
 
 
 def mountaincar_human_demos(episodes: Sequence[int] | None = None) -> TensorDict:
@@ -410,6 +431,10 @@ def _dataset_from_arrays(arrays: dict[str, np.ndarray]) -> TensorDict:
         raise DatasetError(
             f"the array 'episode' must have shape [N], got {list(arrays['episode'].shape)}"
         )
+    not_numbers = {name: str(array.dtype) for name, array in arrays.items()
+                   if array.dtype.kind not in "biufc"}
+    if not_numbers:
+        raise DatasetError(f"arrays of neither numbers nor booleans: {not_numbers}")
     tensors = {
         name: torch.from_numpy(np.ascontiguousarray(array)) for name, array in arrays.items()
     }

@@ -39,6 +39,8 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from pipeline.errors import InputError
+
 __all__ = [
     "KNOWN_ENVS",
     "DiscreteActions",
@@ -72,7 +74,7 @@ EnvFactory = TypeVar("EnvFactory", bound=Callable[..., EnvBase])
 _REGISTRY: dict[str, Callable[..., EnvBase]] = {}
 
 
-class UnknownEnvironmentError(ValueError):
+class UnknownEnvironmentError(InputError):
     """Raised by :func:`make_env` for a name that neither a backend nor a registration knows."""
 
 

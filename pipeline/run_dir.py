@@ -7,8 +7,11 @@ Layout of ``DIR``::
     DIR/checkpoint.pt    the last checkpoint (see :mod:`pipeline.checkpoint`)
     DIR/*.png            plots
 
-A fresh run refuses a folder that already holds a run unless asked to overwrite it, so results
-are never lost by a mistyped ``--out``; a resumed run must have the config it was started with.
+A fresh run refuses a folder that already holds results (a checkpoint, a logged row of
+``metrics.csv`` or any other file) unless asked to overwrite it, so results are never lost by a
+mistyped ``--out``; what a run that stopped before logging anything left (``config.json``, a
+``metrics.csv`` header) is replaced without asking. A resumed run must have the config it was
+started with.
 """
 
 from __future__ import annotations
@@ -27,24 +30,44 @@ def prepare_run_dir(run: Run, recipe: str) -> Path:
     """Create or check ``run.out`` for a fresh, overwritten or resumed run; return it."""
     out = run.out
     config_path = out / CONFIG_FILE
+    results = held_results(out)
+    has_checkpoint = (out / CHECKPOINT_FILE).is_file()
     if run.resume:
-        if not (out / CHECKPOINT_FILE).is_file():
-            raise ConfigError(f"--resume: {out} has no {CHECKPOINT_FILE} to resume from")
+        if not has_checkpoint:
+            what = (f"it holds {', '.join(results)}: pass --overwrite to start over"
+                    if results else "nothing was logged there: run without --resume to start")
+            raise ConfigError(f"--resume: {out} has no {CHECKPOINT_FILE} to resume from ({what}, "
+                              "or give another --out)")
         saved = json.loads(config_path.read_text())
         differences = _differences(saved, run, recipe)
         if differences:
             raise ConfigError(f"--resume: the config differs from the run in {out}: "
                               + "; ".join(differences))
         return out
-    existing = [name for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE)
-                if (out / name).exists()]
-    if existing and not run.overwrite:
-        raise ConfigError(f"{out} already holds a run ({', '.join(existing)}): pass --resume to "
-                          "continue it, --overwrite to start over, or another --out")
-    for name in existing:
-        (out / name).unlink()
+    if results and not run.overwrite:
+        advice = "--resume to continue it, --overwrite" if has_checkpoint else "--overwrite"
+        raise ConfigError(f"{out} already holds a run ({', '.join(results)}): pass {advice} "
+                          "to start over, or another --out")
+    for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE):
+        (out / name).unlink(missing_ok=True)
     save_config(run.config, config_path, preset=run.preset, recipe=recipe)
     return out
+
+
+def held_results(out: Path) -> list[str]:
+    """What in ``out`` a new run would destroy (sorted names): everything but ``config.json`` and a
+    ``metrics.csv`` without a logged row, which a run that stopped before its first row leaves."""
+    if not out.is_dir():
+        return []
+    return sorted(entry.name for entry in out.iterdir()
+                  if entry.name != CONFIG_FILE
+                  and not (entry.name == METRICS_FILE and not _has_rows(entry)))
+
+
+def _has_rows(metrics: Path) -> bool:
+    with metrics.open("rb") as file:
+        file.readline()  # the header
+        return bool(file.read(1))
 
 
 def _differences(saved: dict, run: Run, recipe: str) -> list[str]:

@@ -7,7 +7,8 @@ Every run is one subprocess following the recipe CLI convention::
 which writes ``DIR/metrics.csv`` and ``DIR/config.json``. Run ``s`` of variant ``v`` lives in
 ``OUT/v/seed_s`` and its output goes to ``OUT/v/seed_s/log.txt``. A sweep refuses, before it
 starts anything, run directories that already hold a run (``config.json``, ``metrics.csv`` or
-``checkpoint.pt``), so a repeated command never destroys results; ``existing="resume"``
+``checkpoint.pt``), so a repeated command never destroys results, and a recipe module, preset
+or ``--vary`` field that the recipe's ``--help`` does not know; ``existing="resume"``
 (``--resume``) continues the runs that have a checkpoint and starts the others over (a sweep
 stopped half-way, or finished: a finished run resumes to its end at once), and
 ``existing="overwrite"`` (``--overwrite``) starts them all over. :func:`aggregate` summarises
@@ -34,9 +35,11 @@ CLI::
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import itertools
 import logging
 import os
+import pkgutil
 import re
 import subprocess
 import sys
@@ -143,7 +146,7 @@ def sweep_commands(
 ) -> list[tuple[Path, list[str]]]:
     """The run directory ``out_dir/VARIANT/seed_S`` and argv of every run, variant by variant.
 
-    ``recipe`` is a name under ``recipes`` (``sac``) or a full module path
+    ``recipe`` is a name under ``recipes`` (``online_baselines``) or a full module path
     (``tests.pipeline.fake_recipe``). ``out_dir`` is made absolute, so the commands work
     from any working directory. ``existing`` says what to do with run directories that
     already hold a run (see the module docstring): ``"refuse"`` them, ``"resume"`` them
@@ -212,12 +215,14 @@ def run_sweep(
         The summary table (see :func:`aggregate`).
 
     Raises:
-        ValueError: as :func:`sweep_commands`, before any run starts.
+        ValueError: as :func:`sweep_commands` and :func:`check_recipe_options`, before any
+            run starts.
         SweepError: after aggregating the runs that produced metrics, if any run exited
             with a non-zero code; each failure is also logged as it happens.
     """
     variants = list(variants) if variants is not None else [Variant("default")]
     commands = sweep_commands(recipe, seeds, variants, out_dir, preset, existing)
+    check_recipe_options(recipe, preset, {name for v in variants for name in v.overrides})
     run = _run_on_ray(commands, ray_address) if ray_address else _run_locally(commands, workers)
     returncodes = {}
     with progress(total=len(commands), enabled=show_progress, desc="sweep") as bar:
@@ -242,6 +247,38 @@ def run_sweep(
     if failures:
         raise SweepError(failures, summary)
     return summary
+
+
+def check_recipe_options(recipe: str, preset: str, fields: set[str]) -> None:
+    """Refuse, before any run starts, a recipe module that does not exist, and a preset or
+    config fields that its ``--help`` does not list (where the help lists the presets).
+
+    Raises:
+        ValueError: naming the module, the preset or the fields.
+    """
+    module = recipe_module(recipe)
+    try:
+        found = importlib.util.find_spec(module) is not None
+    except (ModuleNotFoundError, ValueError):  # a parent package that does not exist
+        found = False
+    if not found:
+        recipes = importlib.import_module("recipes")
+        known = sorted(info.name for info in pkgutil.iter_modules(recipes.__path__)
+                       if not info.name.startswith("_"))
+        raise ValueError(f"no recipe module {module!r}; the recipes are {', '.join(known)}")
+    shown = subprocess.run([sys.executable, "-m", module, "--help"], stdin=subprocess.DEVNULL,
+                           capture_output=True, text=True, env={**os.environ, "COLUMNS": "1000"})
+    if shown.returncode != 0:
+        raise ValueError(f"{module} --help failed with exit code {shown.returncode}: "
+                         + " ".join(shown.stderr.strip().splitlines()[-3:]))
+    options = set(re.findall(r"(?<![\w-])--([a-z0-9][a-z0-9-]*)", shown.stdout))
+    unknown = sorted(name for name in fields if name.replace("_", "-") not in options)
+    if unknown:
+        raise ValueError(f"{module} has no option for the field(s) {', '.join(unknown)} "
+                         "(see its --help)")
+    presets = re.search(r"--preset \{([^}]*)\}", shown.stdout)
+    if presets and preset not in presets.group(1).split(","):
+        raise ValueError(f"{module} has no preset {preset!r}; its presets: {presets.group(1)}")
 
 
 def run_command(run_dir: Path, argv: list[str], threads: int = 1) -> int:
@@ -401,11 +438,12 @@ def _parser() -> argparse.ArgumentParser:
         description="Run a recipe over seeds and config variants, then aggregate the metrics\n"
         "into OUT/summary.csv, OUT/final.csv and OUT/eval_*.png.",
         epilog="example:\n"
-        "  python -m pipeline.sweep sac --seeds 0 1 2 --preset smoke --out runs/sac \\\n"
-        "      --vary lr=0.001,0.0003 --vary batch_size=64,256\n"
+        "  python -m pipeline.sweep online_baselines --seeds 0 1 2 --preset smoke \\\n"
+        "      --out runs/online --vary algo=td3,sac --vary batch_size=64,256\n"
         "a tuple field's value lists its items with spaces: --vary 'state_factor=3 3,10 10'",
     )
-    parser.add_argument("recipe", help="recipe name under recipes/ (e.g. sac) or module path")
+    parser.add_argument("recipe",
+                        help="recipe name under recipes/ (e.g. online_baselines) or module path")
     parser.add_argument(
         "--seeds", type=int, nargs="+", required=True, metavar="S", help="seeds to run"
     )

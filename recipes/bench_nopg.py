@@ -69,6 +69,7 @@ from pipeline.benchmark import (
 )
 from pipeline.checkpoint import load_checkpoint, save_checkpoint
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require, write_text_atomic
+from pipeline.errors import run_cli
 from pipeline.logging import CSVLogger, progress
 from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
 
@@ -579,4 +580,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame | None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

@@ -42,6 +42,7 @@ from pipeline.benchmark import timing_summary
 from pipeline.bootstrap import BootstrapMasks
 from pipeline.checkpoint import seed_everything
 from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
+from pipeline.errors import run_cli
 from pipeline.logging import CSVLogger
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 
@@ -209,4 +210,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

@@ -28,6 +28,7 @@ from torchrl.objectives import DQNLoss, HardUpdate
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
+from pipeline.errors import run_cli
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
 from pipeline.online import require_schedule, train_online
@@ -157,4 +158,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

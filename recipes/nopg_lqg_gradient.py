@@ -80,6 +80,7 @@ from modules.kernels import cross_validated_bandwidth
 from modules.nopg import Bandwidths, NOPGLoss, select_bandwidths
 from pipeline.checkpoint import load_checkpoint, save_checkpoint, seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.errors import run_cli
 from pipeline.logging import CSVLogger, progress, read_metrics
 from pipeline.lqg import (
     OPTIMIZATION_THETA,
@@ -518,4 +519,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

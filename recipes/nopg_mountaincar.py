@@ -53,6 +53,7 @@ from pipeline.datasets import (
     mountaincar_human_demos,
 )
 from pipeline.envs import make_env
+from pipeline.errors import run_cli
 from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import plot_learning_curves
 from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS, GYM_ID
@@ -242,4 +243,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

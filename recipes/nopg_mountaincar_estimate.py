@@ -54,6 +54,7 @@ from tensordict.nn import TensorDictModule
 from pipeline.config import ConfigError, RecipeConfig, Run, apply_preset, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES
 from pipeline.envs import make_env
+from pipeline.errors import run_cli
 from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import CSVLogger
 from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS
@@ -254,4 +255,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

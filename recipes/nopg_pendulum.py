@@ -38,6 +38,7 @@ from modules.policies import nopg_actor
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
+from pipeline.errors import run_cli
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
 from pipeline.pendulum import (
@@ -184,4 +185,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

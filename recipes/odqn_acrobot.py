@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
+from pipeline.errors import run_cli
 from recipes._ensemble_dqn import EnsembleDQNConfig, run_recipe
 
 RECIPE = "recipes.odqn_acrobot"
@@ -51,4 +52,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

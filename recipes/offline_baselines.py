@@ -67,6 +67,7 @@ from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES, demonstration_subset, mountaincar_human_demos
 from pipeline.envs import make_env
+from pipeline.errors import run_cli
 from pipeline.evaluation import Episodes, evaluate_episodes
 from pipeline.logging import plot_learning_curves
 from pipeline.offline import BestPolicy, gradient_step, train_offline
@@ -286,4 +287,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

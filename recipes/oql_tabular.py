@@ -64,6 +64,7 @@ from modules.tabular import (
 )
 from pipeline.checkpoint import seed_everything
 from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
+from pipeline.errors import run_cli
 from pipeline.finite_mdp import FiniteMDPEnv
 from pipeline.logging import CSVLogger, plot_learning_curves, progress
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
@@ -343,4 +344,4 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_cli(main, sys.argv[1:])

@@ -149,3 +149,13 @@ def test_parser_lists_fields_in_their_own_group():
     parser = build_parser(ToyConfig, PRESETS)
     titles = [group.title for group in parser._action_groups]
     assert "run" in titles and "config (ToyConfig)" in titles
+
+
+@pytest.mark.parametrize("seed", [-1, 2**31])
+def test_seeds_outside_what_the_libraries_take_are_refused(seed, capsys):
+    with pytest.raises(ConfigError, match=rf"seed must be in \[0, 2147483647\], got {seed}"):
+        ToyConfig(seed=seed)
+    with pytest.raises(SystemExit) as info:
+        parse_cli(ToyConfig, PRESETS, ["--seed", str(seed)])
+    assert info.value.code == 2
+    assert "seed must be in" in capsys.readouterr().err

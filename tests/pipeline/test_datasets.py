@@ -344,6 +344,32 @@ def test_npz_nan_names_the_file_and_key(tmp_path: Path) -> None:
         load_npz(path)
 
 
+def test_npz_of_strings_or_objects_names_the_array(tmp_path: Path) -> None:
+    arrays = npz_arrays()
+    arrays["episode"] = np.array(["a", "a", "a", "b", "b"])
+    with pytest.raises(DatasetError, match=r"neither numbers nor booleans: \{'episode': '<U1'\}"):
+        load_npz(write_npz(tmp_path / "s.npz", **arrays))
+    arrays = npz_arrays()
+    arrays["observation"] = np.array([[1.0, 2.0]] * 4 + [None], dtype=object)
+    path = tmp_path / "o.npz"
+    np.savez(path, **arrays)
+    with pytest.raises(DatasetError, match=rf"^{path}: the array 'observation' holds Python "
+                                           r"objects \(dtype object\)"):
+        load_npz(path)
+
+
+def test_npz_refuses_files_that_are_no_archive(tmp_path: Path) -> None:
+    text = tmp_path / "text.npz"
+    text.write_text("observation,action\n1,2\n")
+    with pytest.raises(DatasetError, match=rf"^{text}: not a NumPy .npz archive"):
+        load_npz(text)
+    single = tmp_path / "single.npz"
+    with single.open("wb") as file:
+        np.save(file, np.zeros((5, 2)))
+    with pytest.raises(DatasetError, match=rf"^{single}: holds a single array \(a .npy file\)"):
+        load_npz(single)
+
+
 def test_npz_missing_file(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="no .npz file"):
         load_npz(tmp_path / "none.npz")

@@ -386,3 +386,19 @@ def test_variant_labels_keep_what_differs_and_return_what_is_shared():
     assert variant_labels(["lr=0.1", "lr=0.1,batch=64"]) == (["lr=0.1", "batch=64"], ["lr=0.1"])
     assert variant_labels(["lr=0.1,batch=64"]) == (["lr=0.1,batch=64"], [])
     assert variant_labels(["default", "lr=0.1"]) == (["default", "lr=0.1"], [])
+
+
+def test_an_unknown_recipe_field_or_preset_is_refused_before_any_run_starts(
+        tmp_path, recipe_importable):
+    with pytest.raises(ValueError, match=r"no recipe module 'recipes.sac'; the recipes are "
+                                         r".*online_baselines"):
+        run_sweep("sac", [0], out_dir=tmp_path, show_progress=False)
+    with pytest.raises(ValueError, match=r"no recipe module 'nowhere.recipe'"):
+        run_sweep("nowhere.recipe", [0], out_dir=tmp_path, show_progress=False)
+    with pytest.raises(ValueError, match=rf"{RECIPE} has no option for the field\(s\) lrr"):
+        run_sweep(RECIPE, [0], [Variant("lrr=0.1", {"lrr": 0.1}), Variant("b", {"scale": 2})],
+                  out_dir=tmp_path, show_progress=False)
+    with pytest.raises(ValueError, match=r"recipes.bench_odqn has no preset 'tiny'; its presets: "
+                                         r"default,paper,smoke"):
+        run_sweep("bench_odqn", [0], out_dir=tmp_path, preset="tiny", show_progress=False)
+    assert not any(tmp_path.iterdir())  # no run folder was made

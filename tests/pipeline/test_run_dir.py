@@ -1,0 +1,87 @@
+"""pipeline/run_dir.py: which folders a fresh run may take, and what --resume needs."""
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import ConfigError, RecipeConfig, Run, param
+from pipeline.run_dir import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE, prepare_run_dir
+
+RECIPE = "tests.toy"
+
+
+@dataclass(frozen=True)
+class ToyConfig(RecipeConfig):
+    lr: float = param(1e-3, "Learning rate.")
+
+
+def run_in(out: Path, *, resume: bool = False, overwrite: bool = False, lr: float = 1e-3) -> Run:
+    return Run(config=ToyConfig(lr=lr), preset="default", out=out, resume=resume,
+               overwrite=overwrite, progress=False)
+
+
+def started(out: Path, *, rows: int = 0, checkpoint: bool = False) -> Path:
+    """A run folder as a run leaves it after logging ``rows`` rows."""
+    prepare_run_dir(run_in(out), RECIPE)
+    lines = ["step,loss"] + [f"{10 * (i + 1)},0.5" for i in range(rows)]
+    (out / METRICS_FILE).write_text("\n".join(lines) + "\n")
+    if checkpoint:
+        (out / CHECKPOINT_FILE).write_bytes(b"checkpoint")
+    return out
+
+
+def test_a_fresh_run_creates_the_folder_and_writes_its_config(tmp_path):
+    out = prepare_run_dir(run_in(tmp_path / "new", lr=0.5), RECIPE)
+    saved = json.loads((out / CONFIG_FILE).read_text())
+    assert saved["recipe"] == RECIPE and saved["config"]["lr"] == 0.5
+
+
+@pytest.mark.parametrize("leftover", ["config only", "metrics header"])
+def test_what_a_run_that_never_logged_left_is_replaced_without_asking(tmp_path, leftover):
+    out = started(tmp_path / "run")
+    if leftover == "config only":
+        (out / METRICS_FILE).unlink()
+    prepare_run_dir(run_in(out, lr=0.25), RECIPE)
+    assert json.loads((out / CONFIG_FILE).read_text())["config"]["lr"] == 0.25
+    assert not (out / METRICS_FILE).exists()
+
+
+def test_a_run_with_logged_rows_but_no_checkpoint_needs_overwrite(tmp_path):
+    out = started(tmp_path / "run", rows=1)
+    with pytest.raises(ConfigError) as info:
+        prepare_run_dir(run_in(out), RECIPE)
+    message = str(info.value)
+    assert f"{out} already holds a run (metrics.csv): pass --overwrite to start over" in message
+    assert "--resume" not in message  # nothing to resume from
+    assert (out / METRICS_FILE).read_text().count("\n") == 2  # untouched
+    prepare_run_dir(run_in(out, overwrite=True), RECIPE)
+    assert not (out / METRICS_FILE).exists()
+
+
+def test_a_run_with_a_checkpoint_suggests_resume(tmp_path):
+    out = started(tmp_path / "run", rows=2, checkpoint=True)
+    with pytest.raises(ConfigError, match=r"\(checkpoint.pt, metrics.csv\): pass --resume to "
+                                          r"continue it, --overwrite to start over"):
+        prepare_run_dir(run_in(out), RECIPE)
+    assert prepare_run_dir(run_in(out, resume=True), RECIPE) == out
+    with pytest.raises(ConfigError, match=r"config differs .*lr: was 0.001, now 0.5"):
+        prepare_run_dir(run_in(out, resume=True, lr=0.5), RECIPE)
+
+
+def test_other_files_in_the_folder_count_as_results(tmp_path):
+    out = started(tmp_path / "run")
+    (out / "learning_curve.png").write_bytes(b"png")
+    with pytest.raises(ConfigError, match=r"holds a run \(learning_curve.png\): pass --overwrite"):
+        prepare_run_dir(run_in(out), RECIPE)
+
+
+def test_resume_without_a_checkpoint_says_what_to_do_instead(tmp_path):
+    with pytest.raises(ConfigError, match="has no checkpoint.pt to resume from .nothing was "
+                                          "logged there: run without --resume to start"):
+        prepare_run_dir(run_in(tmp_path / "empty", resume=True), RECIPE)
+    out = started(tmp_path / "run", rows=1)
+    with pytest.raises(ConfigError, match=r"has no checkpoint.pt to resume from \(it holds "
+                                          r"metrics.csv: pass --overwrite to start over"):
+        prepare_run_dir(run_in(out, resume=True), RECIPE)
