@@ -432,7 +432,7 @@ class NOPGLoss(LossModule):
         position[index] = torch.arange(index.shape[0])
         in_a = active[rows]  # [e] entries in the rows of A (their columns all are)
         pattern = CSRPattern.from_entries(position[rows[in_a]], position[columns[in_a]],
-                                           index.shape[0])
+                                          index.shape[0])
         warm_start = None if self._warm_start is None else tuple(x[index]
                                                                  for x in self._warm_start)
         q_a, mu_a, residual, iterations = self._bicgstab_pair(
