@@ -333,10 +333,10 @@ def load_npz(path: str | os.PathLike[str]) -> TensorDict:
     as one value per transition and reshaped to [N, 1] (the shipped
     ``mountaincar_human_demos.npz`` stores them so). ``done`` is taken from the file if there;
     else it is ``terminated | truncated`` if ``truncated`` is there; else ``terminated`` or
-    the last row of each episode (the last row holding its id: the rows of an episode are
-    assumed to be in time order). ``truncated``, when given, is kept as
-    ``("next", "truncated")``. The result then goes through :func:`validate_dataset` (so float64
-    arrays become float32).
+    the last row of each episode (the last row holding its id: the rows of an episode must be
+    contiguous and in time order; an episode split by other rows is refused). ``truncated``,
+    when given, is kept as ``("next", "truncated")``. The result then goes through
+    :func:`validate_dataset` (so float64 arrays become float32).
 
     Raises:
         FileNotFoundError: if there is no file at ``path``.
@@ -480,8 +480,21 @@ def _one_column(name: str, value: torch.Tensor) -> torch.Tensor:
 
 
 def _last_row_of_each_episode(episode: torch.Tensor) -> torch.Tensor:
-    """[n] bool: True on the last row holding each episode id (``episode`` is [n])."""
+    """[n] bool: True on the last row holding each episode id (``episode`` is [n]).
+
+    Raises:
+        DatasetError: if an episode's rows are not contiguous (its last row would not be
+            where it ended).
+    """
     ids, index = episode.unique(return_inverse=True)  # [n_ids], [n]
+    starts = torch.cat([torch.ones(1, dtype=torch.bool), episode[1:] != episode[:-1]])  # [n]
+    if int(starts.sum()) != len(ids):
+        started, times = episode[starts].unique(return_counts=True)
+        split = started[times > 1].tolist()
+        raise DatasetError(
+            f"the rows of the episodes {split[:5]}{' ...' if len(split) > 5 else ''} are not "
+            "contiguous, so where each one ends cannot be read from 'episode': sort the rows "
+            "by episode (in time order within each), or store 'done' or 'truncated'")
     rows = torch.arange(len(episode))  # [n]
     last = torch.full((len(ids),), -1, dtype=torch.int64)
     last.scatter_reduce_(0, index, rows, reduce="amax")  # [n_ids]

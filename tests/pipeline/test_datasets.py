@@ -370,6 +370,16 @@ def test_npz_refuses_files_that_are_no_archive(tmp_path: Path) -> None:
         load_npz(single)
 
 
+def test_npz_episodes_split_by_other_rows_are_refused_unless_done_is_given(tmp_path: Path):
+    arrays = npz_arrays()
+    arrays["episode"] = np.array([0, 1, 0, 1, 2])  # episodes 0 and 1 interleaved
+    with pytest.raises(DatasetError, match=r"the rows of the episodes \[0, 1\] are not contiguous"):
+        load_npz(write_npz(tmp_path / "i.npz", **arrays))
+    done = np.array([False, False, True, True, True])
+    td = load_npz(write_npz(tmp_path / "d.npz", **arrays, done=done))
+    assert td["next", "done"].squeeze(-1).tolist() == done.tolist()
+
+
 def test_npz_missing_file(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="no .npz file"):
         load_npz(tmp_path / "none.npz")
