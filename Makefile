@@ -10,8 +10,8 @@ setup:
 	$(PYTHON) -m pip install torch==2.13.0
 	$(PYTHON) -m pip install -e '.[dev]'
 
-test:
-	$(PYTHON) -m pytest -q
+test:  # one worker process per core (pytest-xdist)
+	$(PYTHON) -m pytest -q -n auto
 
 test-slow:
 	$(PYTHON) -m pytest -q -m slow
