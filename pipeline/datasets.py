@@ -486,19 +486,16 @@ def _last_row_of_each_episode(episode: torch.Tensor) -> torch.Tensor:
         DatasetError: if an episode's rows are not contiguous (its last row would not be
             where it ended).
     """
-    ids, index = episode.unique(return_inverse=True)  # [n_ids], [n]
-    starts = torch.cat([torch.ones(1, dtype=torch.bool), episode[1:] != episode[:-1]])  # [n]
-    if int(starts.sum()) != len(ids):
+    changes = episode[1:] != episode[:-1]  # [n - 1]
+    starts = torch.cat([torch.ones(1, dtype=torch.bool), changes])  # [n]
+    if int(starts.sum()) != episode.unique().numel():
         started, times = episode[starts].unique(return_counts=True)
         split = started[times > 1].tolist()
         raise DatasetError(
             f"the rows of the episodes {split[:5]}{' ...' if len(split) > 5 else ''} are not "
             "contiguous, so where each one ends cannot be read from 'episode': sort the rows "
             "by episode (in time order within each), or store 'done' or 'truncated'")
-    rows = torch.arange(len(episode))  # [n]
-    last = torch.full((len(ids),), -1, dtype=torch.int64)
-    last.scatter_reduce_(0, index, rows, reduce="amax")  # [n_ids]
-    return rows == last[index]  # [n]
+    return torch.cat([changes, torch.ones(1, dtype=torch.bool)])  # [n] the row before a change
 
 
 def dataset_from_rollout(td: TensorDictBase) -> TensorDict:

@@ -31,7 +31,7 @@ def prepare_run_dir(run: Run, recipe: str) -> Path:
     out = run.out
     config_path = out / CONFIG_FILE
     results = held_results(out)
-    has_checkpoint = (out / CHECKPOINT_FILE).is_file()
+    has_checkpoint = CHECKPOINT_FILE in results
     if run.resume:
         if not has_checkpoint:
             what = (f"it holds {', '.join(results)}: pass --overwrite to start over"
