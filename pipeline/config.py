@@ -105,12 +105,14 @@ def apply_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], name: s
 
 def parse_cli(cls: type[C], presets: Mapping[str, Mapping[str, Any]],
               argv: Sequence[str] | None = None, *, description: str | None = None,
-              default_out: str = "runs/run") -> Run:
+              default_out: str = "runs/run", resumable: bool = True) -> Run:
     """Parse a recipe's command line into a validated :class:`Run`.
 
     Invalid values end the program with a usage message (exit code 2) before any work starts.
+    A recipe that writes no checkpoint passes ``resumable=False``: it has no ``--resume``.
     """
-    parser = build_parser(cls, presets, description=description, default_out=default_out)
+    parser = build_parser(cls, presets, description=description, default_out=default_out,
+                          resumable=resumable)
     args = parser.parse_args(argv)
     overrides = {
         f.name: tuple(value) if isinstance(value, list) else value
@@ -121,16 +123,21 @@ def parse_cli(cls: type[C], presets: Mapping[str, Mapping[str, Any]],
         config = apply_preset(cls, presets, args.preset, **overrides)
     except (ConfigError, TypeError) as error:
         parser.error(str(error))
-    if args.resume and args.overwrite:
+    resume = resumable and args.resume
+    if resume and args.overwrite:
         parser.error("--resume and --overwrite exclude each other")
-    return Run(config=config, preset=args.preset, out=Path(args.out), resume=args.resume,
+    return Run(config=config, preset=args.preset, out=Path(args.out), resume=resume,
                overwrite=args.overwrite, progress=not args.no_progress)
 
 
 def build_parser(cls: type[RecipeConfig], presets: Mapping[str, Mapping[str, Any]], *,
                  description: str | None = None,
-                 default_out: str = "runs/run") -> argparse.ArgumentParser:
-    """The argparse parser of a recipe: run options, then one flag per config field."""
+                 default_out: str = "runs/run",
+                 resumable: bool = True) -> argparse.ArgumentParser:
+    """The argparse parser of a recipe: run options, then one flag per config field.
+
+    ``resumable=False`` leaves out ``--resume`` (a recipe that writes no checkpoint).
+    """
     parser = argparse.ArgumentParser(description=description,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     run = parser.add_argument_group("run")
@@ -138,11 +145,11 @@ def build_parser(cls: type[RecipeConfig], presets: Mapping[str, Mapping[str, Any
                      help="base values of the config (fields below override them); "
                           "smoke: a check in under a minute; paper: the thesis's settings")
     run.add_argument("--out", default=default_out,
-                     help="output folder: metrics.csv, config.json, plots, checkpoints "
-                          "(default: %(default)s)")
-    run.add_argument("--resume", action="store_true",
-                     help="continue the run in --out from its last checkpoint (a recipe "
-                          "that writes none says so and refuses)")
+                     help="output folder: metrics.csv, config.json, plots"
+                          + (", checkpoints" if resumable else "") + " (default: %(default)s)")
+    if resumable:
+        run.add_argument("--resume", action="store_true",
+                         help="continue the run in --out from its last checkpoint")
     run.add_argument("--overwrite", action="store_true",
                      help="start over in an --out folder that already holds results")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -41,7 +41,7 @@ from modules.odqn import ODQNLoss
 from pipeline.benchmark import timing_summary
 from pipeline.bootstrap import BootstrapMasks
 from pipeline.checkpoint import seed_everything
-from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.errors import run_cli
 from pipeline.logging import CSVLogger
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
@@ -155,9 +155,6 @@ def time_updates(config: BenchODQNConfig) -> dict[str, dict[str, float]]:
 
 
 def bench(config: BenchODQNConfig, run: Run) -> pd.DataFrame:
-    if run.resume:
-        raise ConfigError(f"{RECIPE} takes seconds and writes no checkpoint: run it again "
-                          "with --overwrite instead of --resume")
     out = prepare_run_dir(run, RECIPE)
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
@@ -200,7 +197,7 @@ def plot_bench(table: pd.DataFrame, out_png: Path, config: BenchODQNConfig) -> N
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     run = parse_cli(BenchODQNConfig, PRESETS, argv, description=__doc__,
-                    default_out="runs/bench_odqn")
+                    default_out="runs/bench_odqn", resumable=False)
     table = bench(run.config, run)
     print(table[["algo", "heads", "update_ms_median", "update_ms_q25", "update_ms_q75",
                  "ratio_to_dqn", "parameters", "torch_threads", "load_average_1min_before",

@@ -31,7 +31,7 @@ setting, with ``better_in_env`` and ``rated_above_nopg``: does it beat NOPG's po
 environment, and in NOPG's estimate; ``better_discounted_in_env``: is its discounted
 return higher; and the step counts above) and ``estimates.png`` (each setting's estimate
 minus its estimate of NOPG's policy, against the return in the environment). The run takes
-minutes and writes no checkpoint of its own: ``--resume`` is refused.
+minutes and writes no checkpoint of its own: there is no ``--resume``.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from pipeline.config import ConfigError, RecipeConfig, Run, apply_preset, param, parse_cli, require
+from pipeline.config import RecipeConfig, Run, apply_preset, param, parse_cli, require
 from pipeline.datasets import HUMAN_DEMOS_EPISODES
 from pipeline.envs import make_env
 from pipeline.errors import run_cli
@@ -152,9 +152,6 @@ def equivalent_steps(discounted: float, gamma: float) -> float:
 
 def train(config: NOPGEstimateConfig, run: Run) -> pd.DataFrame:
     """Train NOPG, score it and the controllers; write the tables and the plot."""
-    if run.resume:
-        raise ConfigError(f"{RECIPE} writes no checkpoint (it takes minutes): start it again "
-                          "with --overwrite instead of --resume")
     out = prepare_run_dir(run, RECIPE)
     start = time.perf_counter()
     base = nopg_config(config, run.preset)
@@ -233,7 +230,7 @@ def _plot(table: pd.DataFrame, path: Path, base: NOPGMountainCarConfig) -> None:
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     run = parse_cli(NOPGEstimateConfig, PRESETS, argv, description=__doc__,
-                    default_out="runs/nopg_mountaincar_estimate")
+                    default_out="runs/nopg_mountaincar_estimate", resumable=False)
     table = train(run.config, run)
     trained_at = nopg_config(run.config, run.preset)  # the factors NOPG trained with
     at = table[(table.state_factor == trained_at.state_factor[0])

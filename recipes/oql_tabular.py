@@ -37,7 +37,7 @@ loops.
 The discount (not given in the thesis for the tabular runs) is 0.99. Episodes are cut after
 ``N + 9`` steps on the chain (Osband et al.), 200 on Frozen Lake (Gymnasium's limit) and
 300 in the maze (the shortest route collecting all flags takes 28). The runs take minutes
-and write no checkpoint: ``metrics.csv`` is written row by row, and ``--resume`` is refused.
+and write no checkpoint: ``metrics.csv`` is written row by row, and there is no ``--resume``.
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ from modules.tabular import (
     q_learning,
 )
 from pipeline.checkpoint import seed_everything
-from pipeline.config import ConfigError, RecipeConfig, Run, param, parse_cli, require
+from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.errors import run_cli
 from pipeline.finite_mdp import FiniteMDPEnv
 from pipeline.logging import CSVLogger, plot_learning_curves, progress
@@ -228,9 +228,6 @@ def evaluate(agent: TabularAgent, env: FiniteMDPEnv, episodes: int) -> Tensor:
 
 def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
     """Run every algorithm, log, plot; return the metrics table."""
-    if run.resume:
-        raise ConfigError(f"{RECIPE} writes no checkpoint (its runs take minutes): start it "
-                          "again with --overwrite instead of --resume")
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     learners, eval_envs = {}, {}
@@ -328,7 +325,7 @@ def _task_title(config: OQLTabularConfig) -> str:
 
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     run = parse_cli(OQLTabularConfig, PRESETS, argv, description=__doc__,
-                    default_out="runs/oql_tabular")
+                    default_out="runs/oql_tabular", resumable=False)
     metrics = train(run.config, run)
     first_max = pd.read_csv(run.out / "first_max_reward.csv")
     last = metrics.iloc[-1]

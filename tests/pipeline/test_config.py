@@ -110,6 +110,16 @@ def test_invalid_values_exit_with_a_message(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+def test_a_recipe_without_checkpoints_has_no_resume_option(capsys):
+    run = parse_cli(ToyConfig, PRESETS, ["--overwrite"], resumable=False)
+    assert run.overwrite and not run.resume
+    with pytest.raises(SystemExit) as exit_info:
+        parse_cli(ToyConfig, PRESETS, ["--resume"], resumable=False)
+    assert exit_info.value.code == 2
+    assert "unrecognized arguments: --resume" in capsys.readouterr().err
+    assert "--resume" not in build_parser(ToyConfig, PRESETS, resumable=False).format_help()
+
+
 def test_construction_checks_types_and_validates():
     with pytest.raises(ConfigError, match="num_frames must be int, got 1.5"):
         ToyConfig(num_frames=1.5)

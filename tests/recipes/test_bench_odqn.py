@@ -3,11 +3,10 @@
 import pandas as pd
 import pytest
 
-from pipeline.config import ConfigError
 from recipes import bench_odqn
 
 
-def test_bench_rows_and_parameter_counts(tmp_path):
+def test_bench_rows_and_parameter_counts(tmp_path, capsys):
     table = bench_odqn.main(["--preset", "smoke", "--out", str(tmp_path)])
     assert list(table["algo"]) == ["dqn", "bdqn", "odqn"]
     assert list(table["heads"]) == [1, 10, 10]
@@ -17,5 +16,7 @@ def test_bench_rows_and_parameter_counts(tmp_path):
     saved = pd.read_csv(tmp_path / "bench.csv")
     assert list(saved["algo"]) == ["dqn", "bdqn", "odqn"]
     assert (tmp_path / "bench_odqn.png").is_file()
-    with pytest.raises(ConfigError, match="writes no checkpoint"):
+    with pytest.raises(SystemExit) as exit_info:  # no checkpoint, so no --resume
         bench_odqn.main(["--preset", "smoke", "--out", str(tmp_path), "--resume"])
+    assert exit_info.value.code == 2
+    assert "unrecognized arguments: --resume" in capsys.readouterr().err

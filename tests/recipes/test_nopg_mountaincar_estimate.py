@@ -80,10 +80,13 @@ def test_same_seed_gives_the_same_table(tmp_path):
     pd.testing.assert_frame_equal(a, b)
 
 
-def test_bad_config_and_resume_are_refused(tmp_path):
+def test_bad_config_and_resume_are_refused(tmp_path, capsys):
     with pytest.raises(ConfigError, match="gains needs at least one value"):
         NOPGEstimateConfig(gains=())
     with pytest.raises(ConfigError, match="action_factors needs at least one value"):
         NOPGEstimateConfig(action_factors=(50.0, -1.0))
-    with pytest.raises(ConfigError, match="writes no checkpoint"):
+    with pytest.raises(SystemExit) as exit_info:  # no checkpoint, so no --resume
         run_check(tmp_path, "--resume")
+    assert exit_info.value.code == 2
+    assert "unrecognized arguments: --resume" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

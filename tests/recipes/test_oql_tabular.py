@@ -121,7 +121,7 @@ def test_oql_finds_the_far_reward_of_a_short_chain_and_learns_to_go_there(tmp_pa
     assert final["eval/oql/return_mean"] > final["eval/ql/return_mean"]
 
 
-def test_config_errors_name_the_problem(tmp_path) -> None:
+def test_config_errors_name_the_problem(tmp_path, capsys) -> None:
     with pytest.raises(ConfigError, match="unknown algos"):
         oql_tabular.OQLTabularConfig(algos=("ql", "dqn"))
     with pytest.raises(ConfigError, match="multiple of eval_every"):
@@ -129,5 +129,7 @@ def test_config_errors_name_the_problem(tmp_path) -> None:
     with pytest.raises(ConfigError, match="distinct"):
         oql_tabular.OQLTabularConfig(algos=("ql", "ql"))
     run_recipe(tmp_path, "--preset", "smoke")
-    with pytest.raises(ConfigError, match="writes no checkpoint"):
+    with pytest.raises(SystemExit) as exit_info:  # no checkpoint, so no --resume
         run_recipe(tmp_path, "--preset", "smoke", "--resume")
+    assert exit_info.value.code == 2
+    assert "unrecognized arguments: --resume" in capsys.readouterr().err

@@ -3,6 +3,7 @@
 import importlib
 import json
 import pkgutil
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,9 @@ import recipes
 RECIPES = sorted(f"recipes.{m.name}" for m in pkgutil.iter_modules(recipes.__path__)
                  if not m.name.startswith("_"))
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+# recipes that take seconds to minutes and write no checkpoint: they have no --resume
+WITHOUT_CHECKPOINTS = {"recipes.bench_odqn", "recipes.nopg_mountaincar_estimate",
+                       "recipes.oql_tabular"}
 
 
 def test_recipes_are_discovered():
@@ -56,5 +60,7 @@ def test_recipe_help_lists_its_config(recipe):
     result = subprocess.run([sys.executable, "-m", recipe, "--help"], capture_output=True,
                             text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-3000:]
-    for option in ("--preset", "--seed", "--out", "--resume", "--no-progress"):
+    for option in ("--preset", "--seed", "--out", "--overwrite", "--no-progress"):
         assert option in result.stdout
+    has_resume = re.search(r"^\s+--resume\s", result.stdout, re.MULTILINE) is not None
+    assert has_resume == (recipe not in WITHOUT_CHECKPOINTS)
