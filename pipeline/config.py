@@ -30,7 +30,7 @@ import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any, Generic, Literal, TypeVar
 
 from pipeline.errors import InputError
 
@@ -79,10 +79,10 @@ class RecipeConfig:
 
 
 @dataclass(frozen=True)
-class Run:
+class Run(Generic[C]):
     """What :func:`parse_cli` returns: the resolved config and how to run it."""
 
-    config: RecipeConfig
+    config: C
     preset: str
     out: Path
     resume: bool
@@ -105,7 +105,7 @@ def apply_preset(cls: type[C], presets: Mapping[str, Mapping[str, Any]], name: s
 
 def parse_cli(cls: type[C], presets: Mapping[str, Mapping[str, Any]],
               argv: Sequence[str] | None = None, *, description: str | None = None,
-              default_out: str = "runs/run", resumable: bool = True) -> Run:
+              default_out: str = "runs/run", resumable: bool = True) -> Run[C]:
     """Parse a recipe's command line into a validated :class:`Run`.
 
     Invalid values end the program with a usage message (exit code 2) before any work starts.

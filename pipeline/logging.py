@@ -34,7 +34,7 @@ import numbers
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import pandas as pd
@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 STEP = "step"
 
-RunLike = str | Path | pd.DataFrame
+RunLike: TypeAlias = str | Path | pd.DataFrame
 
 
 class CSVLogger:
