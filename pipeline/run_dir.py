@@ -6,12 +6,13 @@ Layout of ``DIR``::
     DIR/metrics.csv      one row per logged step (see :mod:`pipeline.logging`)
     DIR/checkpoint.pt    the last checkpoint (see :mod:`pipeline.checkpoint`)
     DIR/*.png            plots
+    DIR/log.txt          the console output, where a launcher (``pipeline.sweep``) writes it
 
 A fresh run refuses a folder that already holds results (a checkpoint, a logged row of
-``metrics.csv`` or any other file) unless asked to overwrite it, so results are never lost by a
-mistyped ``--out``; what a run that stopped before logging anything left (``config.json``, a
-``metrics.csv`` header) is replaced without asking. A resumed run must have the config it was
-started with.
+``metrics.csv`` or any other file but the launcher's ``log.txt``) unless asked to overwrite it,
+so results are never lost by a mistyped ``--out``; what a run that stopped before logging
+anything left (``config.json``, a ``metrics.csv`` header) is replaced without asking. A resumed
+run must have the config it was started with.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from pipeline.config import ConfigError, Run, save_config
 CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 CHECKPOINT_FILE = "checkpoint.pt"
+LOG_FILE = "log.txt"
 
 
 def prepare_run_dir(run: Run, recipe: str) -> Path:
@@ -56,11 +58,12 @@ def prepare_run_dir(run: Run, recipe: str) -> Path:
 
 def held_results(out: Path) -> list[str]:
     """What in ``out`` a new run would destroy (sorted names): everything but ``config.json`` and a
-    ``metrics.csv`` without a logged row, which a run that stopped before its first row leaves."""
+    ``metrics.csv`` without a logged row, which a run that stopped before its first row leaves,
+    and ``log.txt``, which the launcher of the new run writes before the run starts."""
     if not out.is_dir():
         return []
     return sorted(entry.name for entry in out.iterdir()
-                  if entry.name != CONFIG_FILE
+                  if entry.name not in (CONFIG_FILE, LOG_FILE)
                   and not (entry.name == METRICS_FILE and not _has_rows(entry)))
 
 

@@ -6,9 +6,11 @@ Every run is one subprocess following the recipe CLI convention::
 
 which writes ``DIR/metrics.csv`` and ``DIR/config.json``. Run ``s`` of variant ``v`` lives in
 ``OUT/v/seed_s`` and its output goes to ``OUT/v/seed_s/log.txt``. A sweep refuses, before it
-starts anything, run directories that already hold a run (``config.json``, ``metrics.csv`` or
-``checkpoint.pt``), so a repeated command never destroys results, and a recipe module, preset
-or ``--vary`` field that the recipe's ``--help`` does not know; ``existing="resume"``
+starts anything, run directories that already hold results by the recipes' own rule
+(:func:`pipeline.run_dir.held_results`: a checkpoint, a logged row of ``metrics.csv``, a plot;
+what a run that failed before its first row left is no run), so a repeated command never
+destroys results, and a recipe module, preset or ``--vary`` field that the recipe's ``--help``
+does not know; ``existing="resume"``
 (``--resume``) continues the runs that have a checkpoint and starts the others over (a sweep
 stopped half-way, or finished: a finished run resumes to its end at once), and
 ``existing="overwrite"`` (``--overwrite``) starts them all over. :func:`aggregate` summarises
@@ -53,7 +55,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.logging import STEP, plot_learning_curves, progress, read_metrics, t_interval
-from pipeline.run_dir import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE
+from pipeline.run_dir import CHECKPOINT_FILE, LOG_FILE, METRICS_FILE, held_results
 
 logger = logging.getLogger(__name__)
 
@@ -91,7 +93,7 @@ class RunResult:
 
     @property
     def log_path(self) -> Path:
-        return self.run_dir / "log.txt"
+        return self.run_dir / LOG_FILE
 
 
 class SweepError(RuntimeError):
@@ -168,10 +170,10 @@ def sweep_commands(
             run_dir = out_dir / variant.name / f"seed_{seed}"
             argv = [sys.executable, "-m", recipe_module(recipe), "--preset", preset]
             argv += ["--seed", str(seed), "--out", str(run_dir), "--no-progress"]
-            if any((run_dir / name).exists() for name in (CONFIG_FILE, METRICS_FILE,
-                                                          CHECKPOINT_FILE)):
+            results = held_results(run_dir)
+            if results:
                 held.append(run_dir)
-                resumable = existing == "resume" and (run_dir / CHECKPOINT_FILE).is_file()
+                resumable = existing == "resume" and CHECKPOINT_FILE in results
                 argv.append("--resume" if resumable else "--overwrite")
             commands.append((run_dir, argv + override_args(variant.overrides)))
     if held and existing == "refuse":
@@ -234,7 +236,7 @@ def run_sweep(
                     "run %s failed with exit code %d; see %s",
                     run_dir,
                     returncode,
-                    run_dir / "log.txt",
+                    run_dir / LOG_FILE,
                 )
             bar.update(1)
     labels = [(v.name, s) for v in variants for s in seeds]
@@ -294,7 +296,7 @@ def run_command(run_dir: Path, argv: list[str], threads: int = 1) -> int:
     if "--resume" not in argv:
         (run_dir / METRICS_FILE).unlink(missing_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads))}
-    with open(run_dir / "log.txt", "wb") as log:
+    with open(run_dir / LOG_FILE, "wb") as log:
         return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
                               env=env).returncode
 

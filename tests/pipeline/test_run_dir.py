@@ -7,7 +7,14 @@ from pathlib import Path
 import pytest
 
 from pipeline.config import ConfigError, RecipeConfig, Run, param
-from pipeline.run_dir import CHECKPOINT_FILE, CONFIG_FILE, METRICS_FILE, prepare_run_dir
+from pipeline.run_dir import (
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    LOG_FILE,
+    METRICS_FILE,
+    held_results,
+    prepare_run_dir,
+)
 
 RECIPE = "tests.toy"
 
@@ -46,6 +53,16 @@ def test_what_a_run_that_never_logged_left_is_replaced_without_asking(tmp_path, 
     prepare_run_dir(run_in(out, lr=0.25), RECIPE)
     assert json.loads((out / CONFIG_FILE).read_text())["config"]["lr"] == 0.25
     assert not (out / METRICS_FILE).exists()
+
+
+def test_the_launchers_log_is_not_a_result(tmp_path):
+    # pipeline.sweep opens log.txt in the run folder before the recipe starts
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / LOG_FILE).write_text("")
+    assert held_results(out) == []
+    prepare_run_dir(run_in(out), RECIPE)
+    assert held_results(started(out, rows=1)) == [METRICS_FILE]
 
 
 def test_a_run_with_logged_rows_but_no_checkpoint_needs_overwrite(tmp_path):

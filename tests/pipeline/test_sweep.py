@@ -1,4 +1,4 @@
-"""Tests of pipeline.sweep, running the fake recipe tests.pipeline.fake_recipe."""
+"""Tests of pipeline.sweep, running the fake recipe tests.pipeline.fake_recipe and bench_odqn."""
 
 import json
 import logging
@@ -218,6 +218,28 @@ def test_overwrite_starts_every_earlier_run_over(tmp_path, recipe_importable):
     assert "--overwrite" in argv and "--resume" not in argv
     with pytest.raises(ValueError, match="existing must be one of"):
         sweep_commands(RECIPE, [0], [Variant("default")], tmp_path, "smoke", "keep")
+
+
+def test_a_real_recipe_runs_in_a_sweep_beside_the_log_the_sweep_writes(tmp_path):
+    # The sweep opens log.txt in the run folder before the recipe starts: the recipe's
+    # run-folder check must not take it for results. Seed 1's folder holds what a run that
+    # failed before its first row leaves, which is no run: it starts without flags.
+    leftover = tmp_path / "default" / "seed_1"
+    leftover.mkdir(parents=True)
+    (leftover / "config.json").write_text("{}")
+    (leftover / "log.txt").write_text("error: the earlier run failed\n")
+    (leftover / "metrics.csv").write_text("step,eval/return_mean\n")
+    commands = sweep_commands("bench_odqn", [0, 1], [Variant("default")], tmp_path, "smoke")
+    assert not any(flag in argv for _, argv in commands for flag in ("--resume", "--overwrite"))
+    summary = run_sweep("bench_odqn", [0, 1], out_dir=tmp_path, preset="smoke",
+                        show_progress=False)
+    for seed in (0, 1):
+        run_dir = tmp_path / "default" / f"seed_{seed}"
+        assert len(pd.read_csv(run_dir / "bench.csv")) == 3  # dqn, bdqn, odqn
+        assert json.loads((run_dir / "config.json").read_text())["config"]["seed"] == seed
+    assert set(summary["n"]) == {2}
+    with pytest.raises(ValueError, match="2 run directories already hold a run"):
+        run_sweep("bench_odqn", [0, 1], out_dir=tmp_path, preset="smoke", show_progress=False)
 
 
 def write_csv(path: Path, text: str) -> None:
