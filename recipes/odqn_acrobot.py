@@ -3,7 +3,9 @@
 ``gym:Acrobot-v1`` (Gymnasium: 6-D observation of cosines, sines and velocities, 3 torques,
 reward -1 per step until the tip swings above the bar, at most 500 steps; the thesis's
 Acrobot had a 4-D state and 2 actions (appendix D.6), another implementation, so its returns
-compare only roughly with these). Settings of
+compare only roughly with these; ``--env acrobot_two_torques`` is Gymnasium's Acrobot seen that
+way: the state (theta1, theta2, theta1_dot, theta2_dot) and the torques -1 and +1, see
+``pipeline/acrobot.py``). Settings of
 Table D.4: 10 heads of one hidden layer of 100 ReLU units, squared-error loss, Adam 1e-3,
 batch 32, replay memory 5000, target network copied every 600 updates, bootstrap masks
 p = 0.5, no epsilon for the ensembles, 250k steps (evaluated every 2500, as Table D.4's 3000
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 
 import pandas as pd
 
+from pipeline import acrobot  # noqa: F401  (registers --env acrobot_two_torques)
 from pipeline.errors import run_cli
 from recipes._ensemble_dqn import EnsembleDQNConfig, run_recipe
 

@@ -2,6 +2,7 @@
 recipes/_ensemble_dqn.py): determinism, resume, ODQN bookkeeping, config checks."""
 
 import pytest
+import torch
 
 from pipeline import online
 from recipes import odqn_acrobot, odqn_cartpole_sparse
@@ -48,6 +49,15 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(algo, tmp_path, mon
     logged = assert_crash_and_resume_match(odqn_acrobot, argv, tmp_path, monkeypatch,
                                            kill_at_save=2, saver=online)
     assert logged == [300, 600]
+
+
+def test_the_appendix_d6_acrobot_gives_the_heads_4_inputs_and_2_actions(tmp_path):
+    metrics = run(odqn_acrobot, tmp_path, "--algo", "odqn", "--env", "acrobot_two_torques")
+    assert list(metrics["step"]) == [300, 600]
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=False)["objects"]["loss"]
+    # the smoke preset's 3 heads of 16 hidden units: [heads, in, out] weights
+    assert saved["value_network_params.module.layers.0.weight"].shape == (3, 4, 16)
+    assert saved["value_network_params.module.layers.1.weight"].shape == (3, 16, 2)
 
 
 def test_sparse_cartpole_smoke_runs_every_algorithm(tmp_path):
