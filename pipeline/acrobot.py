@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gymnasium
 import numpy as np
+from gymnasium.envs.classic_control.acrobot import AcrobotEnv
 from torchrl.envs import GymWrapper
 
 from pipeline.envs import register_env
@@ -29,8 +30,8 @@ class AcrobotStateTwoTorques(gymnasium.Wrapper):
 
     def __init__(self, env: gymnasium.Env) -> None:
         super().__init__(env)
-        velocity_high = env.observation_space.high[4:]  # [2] Gymnasium's 4 pi and 9 pi
-        high = np.concatenate([[np.pi, np.pi], velocity_high]).astype(np.float32)
+        high = np.array([np.pi, np.pi, AcrobotEnv.MAX_VEL_1, AcrobotEnv.MAX_VEL_2],
+                        dtype=np.float32)
         self.observation_space = gymnasium.spaces.Box(-high, high, dtype=np.float32)
         self.action_space = gymnasium.spaces.Discrete(len(TORQUE_ACTIONS))
 
