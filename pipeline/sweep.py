@@ -25,6 +25,11 @@ Outputs of :func:`aggregate`, all in ``OUT``:
   for one seed) and ``ci95_*`` the bounds of the 95% Student-t interval of the mean. To get
   a curve, filter by variant and metric.
 * ``final.csv``, the same columns with one row per (variant, metric): its last step.
+* ``runs.csv``, one row per (variant, seed, metric) with the columns
+  ``variant, seed, metric, last_step, n, final, mean_over_run, min, max``: the metric's last
+  logged value and its step, how many steps logged it, and the mean, minimum and maximum of
+  those values (``mean_over_run`` weighs every logged step alike, the run's average when its
+  rows are evenly spaced, as a recipe's evaluations are).
 * one ``eval_*.png`` per ``eval/...`` metric, comparing the variants' learning curves (the
   legend names the ``FIELD=VALUE`` items in which they differ, the title those they share).
 
@@ -61,6 +66,8 @@ logger = logging.getLogger(__name__)
 
 SUMMARY_COLUMNS = ["variant", "metric", STEP, "n", "mean", "median", "std", "ci95_low",
                    "ci95_high"]
+RUN_COLUMNS = ["variant", "seed", "metric", "last_step", "n", "final", "mean_over_run", "min",
+               "max"]
 _FIELD = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _SEED_DIR = re.compile(r"seed_(-?\d+)")
 EXISTING_RUNS = ("refuse", "resume", "overwrite")  # what a sweep does with earlier runs
@@ -344,8 +351,8 @@ def aggregate(out_dir: str | Path) -> pd.DataFrame:
 
     For every variant, numeric metric and step it computes ``n``, ``mean``, ``std``
     (ddof=1) and the 95% t-interval; where a run repeats a step, its last value of each
-    metric counts. Writes ``summary.csv``, ``final.csv`` and one PNG per ``eval/...``
-    metric to ``out_dir`` (layout in the module docstring). Runs that stopped early (a
+    metric counts. Writes ``summary.csv``, ``final.csv``, ``runs.csv`` and one PNG per
+    ``eval/...`` metric to ``out_dir`` (layout in the module docstring). Runs that stopped early (a
     failed run's partial metrics) count at the steps they reached, as ``n`` shows.
 
     Returns:
@@ -356,9 +363,11 @@ def aggregate(out_dir: str | Path) -> pd.DataFrame:
     """
     out_dir = Path(out_dir)
     runs = _load_runs(out_dir)
-    summary = summarize(_long_values(runs))
+    values = _long_values(runs)
+    summary = summarize(values)
     summary.to_csv(out_dir / "summary.csv", index=False)
     final_values(summary).to_csv(out_dir / "final.csv", index=False)
+    run_values(values).to_csv(out_dir / "runs.csv", index=False)
     _plot_eval_metrics(runs, out_dir)
     return summary
 
@@ -381,6 +390,20 @@ def final_values(summary: pd.DataFrame) -> pd.DataFrame:
     """The row of each (variant, metric) at its last step."""
     last = summary.groupby(["variant", "metric"], sort=True)[STEP].idxmax()
     return summary.loc[last].reset_index(drop=True)
+
+
+def run_values(values: pd.DataFrame) -> pd.DataFrame:
+    """Per (variant, seed, metric) figures of each run of a long table of values.
+
+    ``values`` has the columns ``variant, seed, metric, step, value``; the result has
+    :data:`RUN_COLUMNS` (see the module docstring), sorted by variant, seed and metric.
+    """
+    ordered = values.sort_values(["variant", "seed", "metric", STEP], kind="stable")
+    grouped = ordered.groupby(["variant", "seed", "metric"], sort=True)
+    stats = grouped.agg(last_step=(STEP, "last"), n=("value", "count"),
+                        final=("value", "last"), mean_over_run=("value", "mean"),
+                        min=("value", "min"), max=("value", "max"))
+    return stats.reset_index()[RUN_COLUMNS]
 
 
 def parse_vary(specs: Sequence[str]) -> list[Variant]:
@@ -438,7 +461,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m pipeline.sweep",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Run a recipe over seeds and config variants, then aggregate the metrics\n"
-        "into OUT/summary.csv, OUT/final.csv and OUT/eval_*.png.",
+        "into OUT/summary.csv, OUT/final.csv, OUT/runs.csv (each run's final value, mean\n"
+        "over the run, minimum and maximum of every metric) and OUT/eval_*.png.",
         epilog="example:\n"
         "  python -m pipeline.sweep online_baselines --seeds 0 1 2 --preset smoke \\\n"
         "      --out runs/online --vary algo=td3,sac --vary batch_size=64,256\n"

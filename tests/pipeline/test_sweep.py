@@ -7,10 +7,12 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from pipeline.sweep import (
+    RUN_COLUMNS,
     SUMMARY_COLUMNS,
     SweepError,
     Variant,
@@ -141,6 +143,13 @@ def test_run_sweep_two_variants_three_seeds(tmp_path, recipe_importable):
         ["unit", "train/loss"],
     ]
     assert (final["step"] == STEPS[-1]).all()
+    runs = pd.read_csv(tmp_path / "runs.csv").set_index(["variant", "seed", "metric"])
+    for name, scale in scales.items():
+        for seed in seeds:
+            returns = [fake_metrics(seed, step, scale)["eval/return_mean"] for step in STEPS]
+            row = runs.loc[(name, seed, "eval/return_mean")]
+            assert row["final"] == returns[-1] and row["max"] == max(returns)
+            assert row["mean_over_run"] == pytest.approx(sum(returns) / len(returns), rel=1e-12)
     unit_return = final[(final.variant == "unit") & (final.metric == "eval/return_mean")].iloc[0]
     assert_row(unit_return, hand_stats([30.0, 31.0, 32.0]))
     png = (tmp_path / "eval_return_mean.png").read_bytes()
@@ -298,6 +307,25 @@ def test_aggregate_hand_made_runs(tmp_path):
         ["B", "eval/return_mean", 5, 1],
     ]
     assert final["mean"].tolist() == [15.0, 3.0, 3.5]
+
+    runs = pd.read_csv(tmp_path / "runs.csv")
+    assert list(runs.columns) == RUN_COLUMNS
+    figures = ["last_step", "n", "final", "mean_over_run", "min", "max"]
+    assert runs[["variant", "seed", "metric"]].values.tolist() == [
+        ["A", 0, "eval/return_mean"], ["A", 0, "train/loss"],
+        ["A", 1, "eval/return_mean"], ["A", 1, "train/loss"],
+        ["A", 2, "eval/return_mean"], ["A", 2, "train/loss"],
+        ["B", 3, "eval/return_mean"],
+    ]
+    assert runs[figures].to_numpy() == pytest.approx(np.array([
+        [20, 3, 10.0, 6.0, 1.0, 10.0],  # 1, 7, 10: the last value of each repeated step
+        [20, 3, 2.0, 7 / 3, 1.0, 4.0],
+        [20, 2, 20.0, 11.5, 3.0, 20.0],  # step 10 logged no return
+        [20, 3, 4.0, 13 / 3, 3.0, 6.0],
+        [0, 1, 5.0, 5.0, 5.0, 5.0],
+        [0, 1, 5.0, 5.0, 5.0, 5.0],
+        [5, 2, 3.5, 3.0, 2.5, 3.5],  # the torn line is not a value
+    ]), rel=1e-12)
     assert (tmp_path / "eval_return_mean.png").read_bytes().startswith(b"\x89PNG")
 
 
