@@ -352,8 +352,8 @@ def aggregate(out_dir: str | Path) -> pd.DataFrame:
     For every variant, numeric metric and step it computes ``n``, ``mean``, ``std``
     (ddof=1) and the 95% t-interval; where a run repeats a step, its last value of each
     metric counts. Writes ``summary.csv``, ``final.csv``, ``runs.csv`` and one PNG per
-    ``eval/...`` metric to ``out_dir`` (layout in the module docstring). Runs that stopped early (a
-    failed run's partial metrics) count at the steps they reached, as ``n`` shows.
+    ``eval/...`` metric to ``out_dir`` (layout in the module docstring). Runs that stopped
+    early (a failed run's partial metrics) count at the steps they reached, as ``n`` shows.
 
     Returns:
         The summary table, sorted by variant, metric and step.
