@@ -2,12 +2,12 @@
 
 Every ``eval_every`` updates the policy is evaluated, a row is logged to ``metrics.csv`` and a
 checkpoint is written, so a killed run resumes (``--resume``) where its last checkpoint was
-and ends with the same metrics as an uninterrupted one. :func:`gradient_step` builds the
-update of a TorchRL loss: the whole dataset per step (NOPG) or a minibatch sampled from a
-replay buffer (the offline actor-critic baselines). With a :class:`BestPolicy`, the loop also
-keeps a copy of the policy that scored best and evaluates that copy once more at the end, on
-episodes of its own, so that "the best policy during training" has a figure that was not used
-to pick it.
+and ends with the same metrics as an uninterrupted one. ``pipeline.updates.gradient_step``
+builds the update of a TorchRL loss: the whole dataset per step (NOPG) or a minibatch sampled
+from a replay buffer (the offline actor-critic baselines). With a :class:`BestPolicy`, the
+loop also keeps a copy of the policy that scored best and evaluates that copy once more at the
+end, on episodes of its own, so that "the best policy during training" has a figure that was
+not used to pick it.
 """
 
 from __future__ import annotations
@@ -15,57 +15,18 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
 
 from pipeline.checkpoint import load_checkpoint, save_checkpoint
 from pipeline.config import Run
 from pipeline.evaluation import Episodes
 from pipeline.logging import CSVLogger, progress
 from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE
-
-#: One update: called with the 0-based index of the update, returns the scalars to log.
-Update = Callable[[int], dict[str, float]]
-
-
-def gradient_step(loss: Callable[[TensorDictBase], TensorDictBase],
-                  sample: Callable[[], TensorDictBase],
-                  optimizers: Sequence[tuple[torch.optim.Optimizer, int]], *,
-                  log_keys: Sequence[str] = (),
-                  after_step: Callable[[], None] | None = None,
-                  after_step_every: int = 1) -> Update:
-    """The update that backpropagates the sum of every ``loss_*`` entry of
-    ``loss(sample())`` and steps each ``(optimizer, every)`` of ``optimizers`` on the updates
-    whose index is a multiple of ``every`` (TD3's delayed actor: ``every = 2``), then, on the
-    updates whose index is a multiple of ``after_step_every``, calls ``after_step`` (a
-    target-network update: TD3 moves its targets with the delayed actor); it returns
-    ``{key: value}`` of ``log_keys``.
-
-    Summing the ``loss_*`` entries is the same as stepping each on its own: TorchRL's
-    actor-critic losses detach the critic inside the actor's loss and the actor inside the
-    critic's target, and every optimizer owns its own parameters.
-    """
-    if after_step_every < 1:
-        raise ValueError(f"after_step_every must be >= 1, got {after_step_every}")
-
-    def update(index: int) -> dict[str, float]:
-        result = loss(sample())
-        total = sum(value for key, value in result.items() if key.startswith("loss_"))
-        for optimizer, _ in optimizers:
-            optimizer.zero_grad()
-        total.backward()
-        for optimizer, every in optimizers:
-            if index % every == 0:
-                optimizer.step()
-        if after_step is not None and index % after_step_every == 0:
-            after_step()
-        return {key: result[key].item() for key in log_keys}
-
-    return update
+from pipeline.updates import Update
 
 
 @dataclass(frozen=True)

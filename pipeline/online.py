@@ -26,12 +26,10 @@ from pipeline.checkpoint import load_checkpoint, save_checkpoint
 from pipeline.config import Run, require
 from pipeline.logging import CSVLogger, progress
 from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE
+from pipeline.updates import Update
 
 #: Added to the seed, times the index of the evaluation interval, to seed each interval's env.
 SEGMENT_SEED_STRIDE = 7_919
-
-#: One update: called with the number of the update (from 1), returns the scalars to log.
-Update = Callable[[int], dict[str, float]]
 
 
 def require_schedule(config) -> None:

@@ -4,7 +4,8 @@ Not a recipe itself: the config base and the training function that DQN, bootstr
 and optimistic DQN share (thesis section 7.3, Algorithm 3, Table D.4), wired on the shared
 online loop (``pipeline.online.train_online``):
 
-- ``dqn``: TorchRL's ``DQNLoss`` (one head, target network, epsilon-greedy decayed linearly);
+- ``dqn``: TorchRL's ``DQNLoss`` (``modules.dqn.build_dqn``: one head, target network,
+  epsilon-greedy decayed linearly);
 - ``bdqn``: ``modules.bdqn.BDQNLoss`` on ``num_heads`` heads, a head drawn per episode;
 - ``odqn``: ``modules.odqn.ODQNLoss``, head 0 the exploration head ``Q_E`` (output layer
   initialised near 0), ``num_heads - 1`` ordinary heads; per episode an ordinary head is drawn
@@ -30,10 +31,11 @@ import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, InitTracker
-from torchrl.modules import MLP, EGreedyModule, QValueActor
-from torchrl.objectives import DQNLoss, HardUpdate
+from torchrl.modules import EGreedyModule
+from torchrl.objectives import HardUpdate
 
 from modules.bdqn import BDQNLoss
+from modules.dqn import build_dqn
 from modules.ensembles import EnsembleExplorationPolicy, EnsembleQNetwork, MajorityVotePolicy
 from modules.odqn import ODQNLoss
 from pipeline.bootstrap import BootstrapMasks
@@ -44,6 +46,7 @@ from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
 from pipeline.online import require_schedule, train_online
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.updates import gradient_step
 
 EVAL_SEED_OFFSET = 1_000_003
 EVAL_MAX_STEPS = 10_000  # a cap only: the environments end their episodes earlier
@@ -126,12 +129,8 @@ def build_agent(config: EnsembleDQNConfig, env: EnvBase):
     num_actions = env.action_spec.shape[-1]
     observation_dim = env.observation_spec["observation"].shape[-1]
     if config.algo == "dqn":
-        q_net = MLP(in_features=observation_dim, out_features=num_actions,
-                    num_cells=[config.hidden], activation_class=torch.nn.ReLU)
-        actor = QValueActor(q_net, in_keys=["observation"], spec=env.action_spec)
-        loss = DQNLoss(actor, loss_function=config.loss_function, delay_value=True,
-                       double_dqn=False, action_space=env.action_spec)
-        loss.make_value_estimator(gamma=config.gamma)
+        loss, actor = build_dqn(observation_dim, env.action_spec, (config.hidden,),
+                                gamma=config.gamma, loss_function=config.loss_function)
         explore = EGreedyModule(env.action_spec, eps_init=config.eps_init,
                                 eps_end=config.eps_end,
                                 annealing_num_steps=config.eps_decay_frames)
@@ -169,20 +168,14 @@ def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
                                     batch_size=config.batch_size, transform=transform)
 
-    def update(number: int) -> dict[str, float]:
-        out_td = loss(buffer.sample())
-        total = sum(value for key, value in out_td.items() if key.startswith("loss"))
-        optimizer.zero_grad()
-        total.backward()
-        if config.max_grad_norm is not None:
-            torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-        optimizer.step()
-        if number % config.target_update_interval == 0:
-            target_updater.step()
-            if config.algo == "odqn":
-                loss.adapt_eta()
-        return {key: float(value.detach()) for key, value in out_td.items()}
+    def update_targets() -> None:
+        target_updater.step()
+        if config.algo == "odqn":
+            loss.adapt_eta()
 
+    update = gradient_step(loss, buffer.sample, [(optimizer, 1)], log_keys=None,
+                           max_grad_norm=config.max_grad_norm, after_step=update_targets,
+                           after_step_every=config.target_update_interval)
     train_online(env, policy, buffer, update,
                  objects={"loss": loss, "policy": policy, "optimizer": optimizer,
                           "buffer": buffer},

@@ -14,7 +14,8 @@ from tensordict.nn import TensorDictModule
 
 from modules.nopg import NOPGLoss
 from pipeline.config import RecipeConfig, Run, require
-from pipeline.offline import gradient_step, train_offline
+from pipeline.offline import train_offline
+from pipeline.updates import gradient_step
 
 #: Count fields every NOPG recipe has; each must be >= 1.
 COUNT_FIELDS = ("updates", "hidden", "num_neighbours", "policy_samples", "eval_every")

@@ -7,7 +7,7 @@ updates and ``repeats`` timed ones: sample a batch, the loss, backward, gradient
 an Adam step, as recipes/odqn_acrobot.py updates. The timed updates of the settings are
 interleaved (one of each in turn), so that the ratios hold on a loaded machine. Settings:
 
-- ``dqn``: TorchRL's ``DQNLoss`` on a one-head MLP;
+- ``dqn``: TorchRL's ``DQNLoss`` on a one-head MLP (``modules.dqn.build_dqn``);
 - ``bdqn``: ``BDQNLoss`` on an ``M``-head ``EnsembleQNetwork`` (the heads in one batched call);
 - ``odqn``: ``ODQNLoss`` on the same ensemble with its exploration head (the exploration
   target, KL count and bonus statistics included).
@@ -32,10 +32,10 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, OneHot, TensorDictReplayBuffer
-from torchrl.modules import MLP, QValueActor
-from torchrl.objectives import DQNLoss, LossModule
+from torchrl.objectives import LossModule
 
 from modules.bdqn import BDQNLoss
+from modules.dqn import build_dqn
 from modules.ensembles import EnsembleQNetwork
 from modules.odqn import ODQNLoss
 from pipeline.benchmark import timing_summary
@@ -45,6 +45,7 @@ from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.errors import run_cli
 from pipeline.logging import CSVLogger
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.updates import gradient_step
 
 RECIPE = "recipes.bench_odqn"
 OBSERVATION_DIM, NUM_ACTIONS = 6, 3  # gym:Acrobot-v1
@@ -95,11 +96,7 @@ def random_transitions(n: int, generator: torch.Generator) -> TensorDict:
 def build_loss(algo: str, config: BenchODQNConfig) -> tuple[LossModule, int]:
     """The loss of ``algo`` and the number of bootstrap-masked heads (0 for DQN)."""
     if algo == "dqn":
-        q_net = MLP(in_features=OBSERVATION_DIM, out_features=NUM_ACTIONS,
-                    num_cells=[config.hidden], activation_class=torch.nn.ReLU)
-        actor = QValueActor(q_net, in_keys=["observation"], spec=OneHot(NUM_ACTIONS))
-        loss = DQNLoss(actor, loss_function="l2", delay_value=True, double_dqn=False)
-        loss.make_value_estimator(gamma=0.99)
+        loss, _ = build_dqn(OBSERVATION_DIM, OneHot(NUM_ACTIONS), (config.hidden,), gamma=0.99)
         return loss, 0
     optimistic = algo == "odqn"
     network = EnsembleQNetwork(OBSERVATION_DIM, NUM_ACTIONS, num_heads=config.num_heads,
@@ -121,16 +118,8 @@ def prepare_update(algo: str, config: BenchODQNConfig) -> tuple[Callable[[], Non
     buffer.extend(random_transitions(config.buffer_size,
                                      torch.Generator().manual_seed(config.seed)))
     optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
-
-    def update() -> None:
-        out = loss(buffer.sample())
-        total = sum(value for key, value in out.items() if key.startswith("loss"))
-        optimizer.zero_grad()
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(loss.parameters(), 10.0)
-        optimizer.step()
-
-    return update, sum(p.numel() for p in loss.parameters())
+    step = gradient_step(loss, buffer.sample, [(optimizer, 1)], max_grad_norm=10.0)
+    return lambda: step(1), sum(p.numel() for p in loss.parameters())
 
 
 def time_updates(config: BenchODQNConfig) -> dict[str, dict[str, float]]:

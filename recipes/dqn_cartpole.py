@@ -22,9 +22,10 @@ import pandas as pd
 import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, HardUpdate
 
+from modules.dqn import build_dqn
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.envs import make_env
@@ -33,6 +34,7 @@ from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
 from pipeline.online import require_schedule, train_online
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.updates import gradient_step
 
 RECIPE = "recipes.dqn_cartpole"
 EVAL_SEED_OFFSET = 1_000_003
@@ -90,14 +92,9 @@ PRESETS: dict[str, dict] = {
 
 def build_agent(config: DQNCartpoleConfig, env) -> tuple[DQNLoss, TensorDictSequential]:
     """The DQN loss (online and target Q-networks) and the epsilon-greedy behaviour policy."""
-    num_actions = env.action_spec.shape[-1]
-    q_net = MLP(out_features=num_actions, num_cells=list(config.hidden_sizes),
-                activation_class=torch.nn.ReLU)
-    actor = QValueActor(q_net, in_keys=["observation"], spec=env.action_spec)
-    actor(env.reset())
-    loss = DQNLoss(actor, loss_function="smooth_l1", delay_value=True,
-                   double_dqn=config.double_dqn, action_space=env.action_spec)
-    loss.make_value_estimator(gamma=config.gamma)
+    loss, actor = build_dqn(env.observation_spec["observation"].shape[-1], env.action_spec,
+                            config.hidden_sizes, gamma=config.gamma,
+                            double_dqn=config.double_dqn, loss_function="smooth_l1")
     explore = EGreedyModule(env.action_spec, eps_init=config.eps_init, eps_end=config.eps_end,
                             annealing_num_steps=config.eps_decay_frames)
     return loss, TensorDictSequential(actor, explore)
@@ -117,17 +114,9 @@ def train(config: DQNCartpoleConfig, run: Run) -> pd.DataFrame:
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
                                     batch_size=config.batch_size)
-
-    def update(number: int) -> dict[str, float]:
-        loss_value = loss(buffer.sample())["loss"]
-        optimizer.zero_grad()
-        loss_value.backward()
-        torch.nn.utils.clip_grad_norm_(loss.parameters(), config.max_grad_norm)
-        optimizer.step()
-        if number % config.target_update_interval == 0:
-            target_updater.step()
-        return {"loss": loss_value.item()}
-
+    update = gradient_step(loss, buffer.sample, [(optimizer, 1)], log_keys=("loss",),
+                           max_grad_norm=config.max_grad_norm, after_step=target_updater.step,
+                           after_step_every=config.target_update_interval)
     train_online(env, policy, buffer, update,
                  objects={"loss": loss, "policy": policy, "optimizer": optimizer,
                           "buffer": buffer},

@@ -70,9 +70,10 @@ from pipeline.envs import make_env
 from pipeline.errors import run_cli
 from pipeline.evaluation import Episodes, evaluate_episodes
 from pipeline.logging import plot_learning_curves
-from pipeline.offline import BestPolicy, gradient_step, train_offline
+from pipeline.offline import BestPolicy, train_offline
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 from pipeline.tasks import TASK_ENVS
+from pipeline.updates import gradient_step
 
 RECIPE = "recipes.offline_baselines"
 HELDOUT_SEED_OFFSET = 7_000_003  # the best policy's own episodes, apart from every other seed

@@ -1,48 +1,15 @@
-"""The offline loop's update: the sum of the loss terms, delayed optimisers, the target hook;
-the loop's rows, best return and checkpoints."""
+"""The offline loop: its rows, best return and checkpoints."""
 
 import math
 
 import pandas as pd
 import pytest
 import torch
-from tensordict import TensorDict
 
 from pipeline import offline
 from pipeline.config import Run
 from pipeline.evaluation import Episodes
-from pipeline.offline import gradient_step, train_offline
-
-
-class TwoTermLoss(torch.nn.Module):
-    """``loss_a = a^2``, ``loss_b = (b - 1)^2`` and a diagnostic that is not a loss."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.a = torch.nn.Parameter(torch.tensor(2.0))
-        self.b = torch.nn.Parameter(torch.tensor(3.0))
-
-    def forward(self, batch: TensorDict) -> TensorDict:
-        return TensorDict({"loss_a": self.a ** 2, "loss_b": (self.b - 1) ** 2,
-                           "diagnostic": 100 * self.a * self.b * batch["x"]}, [])
-
-
-def test_gradient_step_sums_the_losses_and_delays_the_second_optimiser():
-    loss = TwoTermLoss()
-    sgd_a = torch.optim.SGD([loss.a], lr=0.25)
-    sgd_b = torch.optim.SGD([loss.b], lr=0.25)
-    hook_calls = []
-    update = gradient_step(loss, lambda: TensorDict({"x": torch.tensor(1.0)}, []),
-                           [(sgd_a, 1), (sgd_b, 2)], log_keys=("loss_a", "diagnostic"),
-                           after_step=lambda: hook_calls.append(1))
-    logged = update(0)  # both step: a = 2 - 0.25 * 4 = 1, b = 3 - 0.25 * 4 = 2
-    assert logged == {"loss_a": 4.0, "diagnostic": 600.0}
-    assert (loss.a.item(), loss.b.item()) == (1.0, 2.0)
-    update(1)  # only a steps (b's every = 2): a = 1 - 0.25 * 2 = 0.5; b's stale gradient unused
-    assert (loss.a.item(), loss.b.item()) == (0.5, 2.0)
-    update(2)  # both: a = 0.5 - 0.25, b = 2 - 0.25 * 2 (its gradient zeroed, not accumulated)
-    assert (loss.a.item(), loss.b.item()) == (0.25, 1.5)
-    assert len(hook_calls) == 3
+from pipeline.offline import train_offline
 
 
 def test_train_offline_logs_each_evaluation_and_the_best_so_far(tmp_path):
@@ -81,18 +48,6 @@ def test_train_offline_logs_the_mean_episode_length_of_an_episodes_record(tmp_pa
     assert list(metrics["eval/length_mean"]) == [534.5, 80.5]
 
 
-def test_gradient_step_calls_the_target_hook_with_the_delayed_optimiser():
-    loss = TwoTermLoss()
-    sgd = torch.optim.SGD([loss.a, loss.b], lr=0.0)
-    hook_calls = []
-    update = gradient_step(loss, lambda: TensorDict({"x": torch.tensor(1.0)}, []), [(sgd, 1)],
-                           after_step=lambda: hook_calls.append(len(hook_calls)),
-                           after_step_every=3)
-    for index in range(7):
-        update(index)
-    assert hook_calls == [0, 1, 2]  # on the updates 0, 3 and 6
-
-
 class Scalar(torch.nn.Module):
     def __init__(self) -> None:
         super().__init__()
@@ -124,11 +79,6 @@ def test_the_best_policy_is_kept_and_evaluated_on_its_own_episodes_at_the_end(tm
     heldout = metrics["eval/best_heldout_return_mean"]
     assert heldout.isna().tolist() == [True, True, False] and heldout.iloc[-1] == 15.0
     assert list(metrics["eval/return_best"]) == [1.0, 4.0, 4.0]
-
-
-def test_after_step_every_must_be_positive():
-    with pytest.raises(ValueError, match="after_step_every must be >= 1"):
-        gradient_step(TwoTermLoss(), lambda: None, [], after_step_every=0)
 
 
 def test_a_best_policy_without_weights_in_its_state_dict_is_refused(tmp_path):
