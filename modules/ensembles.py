@@ -16,6 +16,8 @@ Acting (Algorithm 3) and evaluating with an ensemble, on a ``TensorDict`` holdin
   flag ``psi``; act ``argmax_a Q_i(s, a) + psi Q_E(s, a)``. Without an exploration head this is
   bootstrapped DQN's behaviour (a head per episode).
 - :class:`MajorityVotePolicy`: the greedy action most ordinary heads agree on (evaluation).
+- :class:`HeadPolicy`: one head's greedy action, optionally with ``Q_E`` added: what an episode
+  of :class:`EnsembleExplorationPolicy` does once its head and flag are drawn (inspection).
 
 Actions are written one-hot (``[*B, A]``), as TorchRL's ``QValueModule`` writes them.
 """
@@ -216,10 +218,37 @@ class MajorityVotePolicy(TensorDictModuleBase):
         return tensordict.set("action", _one_hot_argmax(votes.to(q.dtype)))
 
 
+class HeadPolicy(TensorDictModuleBase):
+    """``argmax_a Q_head(s, a) + psi Q_E(s, a)`` for a fixed ``head`` and ``psi``
+    (``optimistic``): ``action_value [*B, M, A]`` -> one-hot ``action [*B, A]``.
+
+    ``optimistic=True`` needs an exploration head (head 0), which then cannot be ``head``.
+    """
+
+    in_keys = ["action_value"]
+    out_keys = ["action"]
+
+    def __init__(self, head: int, *, optimistic: bool = False) -> None:
+        super().__init__()
+        if head < 0 or (optimistic and head == 0):
+            raise ValueError(f"head must be >= 0 (>= 1 with optimistic=True: head 0 is Q_E), "
+                             f"got {head}")
+        self.head, self.optimistic = head, optimistic
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        q = tensordict.get("action_value")  # [*B, M, A]
+        if self.head >= q.shape[-2]:
+            raise ValueError(f"head {self.head} out of range: the ensemble has {q.shape[-2]} "
+                             f"heads")
+        values = q[..., self.head, :]  # [*B, A]
+        if self.optimistic:
+            values = values + q[..., 0, :]
+        return tensordict.set("action", _one_hot_argmax(values))
+
+
 def _one_hot_argmax(values: Tensor) -> Tensor:
     """One-hot (int64) of the argmax over the last axis: ``[*B, A] -> [*B, A]``."""
     return nn.functional.one_hot(values.argmax(-1), values.shape[-1])
-
 
 
 class EnsembleQLoss(LossModule):

@@ -17,13 +17,17 @@ their replay buffer draws a Bernoulli(``mask_probability``) bootstrap mask per t
 head on write (``pipeline.bootstrap.BootstrapMasks``), and their greedy evaluation is the
 majority vote of the ordinary heads. Every ``eval_every`` steps the greedy policy plays
 ``eval_episodes`` episodes from fixed initial states, a row is logged and a checkpoint written
-(``--resume`` continues from it).
+(``--resume`` continues from it). ``restore_run`` rebuilds a BDQN or ODQN run from its folder
+for inspection (``recipes/odqn_heads.py``).
 """
 
 from __future__ import annotations
 
+import importlib
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import pandas as pd
@@ -39,18 +43,27 @@ from modules.dqn import build_dqn
 from modules.ensembles import EnsembleExplorationPolicy, EnsembleQNetwork, MajorityVotePolicy
 from modules.odqn import ODQNLoss
 from pipeline.bootstrap import BootstrapMasks
-from pipeline.checkpoint import seed_everything
-from pipeline.config import RecipeConfig, Run, param, parse_cli, require
+from pipeline.checkpoint import CheckpointError, load_checkpoint, seed_everything
+from pipeline.config import (
+    ConfigError,
+    RecipeConfig,
+    Run,
+    load_config,
+    param,
+    parse_cli,
+    require,
+)
 from pipeline.envs import make_env
 from pipeline.evaluation import evaluate_policy
 from pipeline.logging import plot_learning_curves
 from pipeline.online import require_schedule, train_online
-from pipeline.run_dir import METRICS_FILE, prepare_run_dir
+from pipeline.run_dir import CHECKPOINT_FILE, METRICS_FILE, prepare_run_dir
 from pipeline.updates import gradient_step
 
 EVAL_SEED_OFFSET = 1_000_003
 EVAL_MAX_STEPS = 10_000  # a cap only: the environments end their episodes earlier
 LABELS = {"dqn": "DQN", "bdqn": "BDQN", "odqn": "ODQN"}
+ENSEMBLE_RECIPES = ("recipes.odqn_acrobot", "recipes.odqn_cartpole_sparse")
 
 
 @dataclass(frozen=True)
@@ -152,6 +165,59 @@ def build_agent(config: EnsembleDQNConfig, env: EnvBase):
     return loss, TensorDictSequential(value, heads, explore), greedy, explore
 
 
+def make_buffer(config: EnsembleDQNConfig) -> TensorDictReplayBuffer:
+    """The replay memory; for the ensembles it draws the bootstrap masks on write."""
+    masked_heads = {"dqn": 0, "bdqn": config.num_heads, "odqn": config.num_heads - 1}
+    transform = (BootstrapMasks(masked_heads[config.algo], config.mask_probability,
+                                seed=config.seed) if config.algo != "dqn" else None)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
+                                  batch_size=config.batch_size, transform=transform)
+
+
+def checkpointed(loss, policy, optimizer, buffer) -> dict:
+    """What a run's ``checkpoint.pt`` holds, by name."""
+    return {"loss": loss, "policy": policy, "optimizer": optimizer, "buffer": buffer}
+
+
+@dataclass(frozen=True)
+class RestoredRun:
+    """A finished (or stopped) ensemble run, rebuilt from its folder."""
+
+    config: EnsembleDQNConfig
+    recipe: str
+    step: int  # decisions collected when the checkpoint was written
+    loss: BDQNLoss | ODQNLoss
+    value: TensorDictModule  # observation -> action_value [*B, M, A]
+    greedy: TensorDictSequential  # the majority vote the run was evaluated with
+    buffer: TensorDictReplayBuffer
+
+
+def restore_run(run_dir: Path) -> RestoredRun:
+    """Rebuild the BDQN or ODQN run in ``run_dir`` from its ``config.json`` and
+    ``checkpoint.pt``; a wrong folder raises :class:`pipeline.config.ConfigError`."""
+    config_file, checkpoint = run_dir / "config.json", run_dir / CHECKPOINT_FILE
+    for path in (config_file, checkpoint):
+        if not path.is_file():
+            raise ConfigError(f"{run_dir} is not a finished ensemble-DQN run: no {path.name}")
+    recipe = json.loads(config_file.read_text()).get("recipe")
+    if recipe not in ENSEMBLE_RECIPES:
+        raise ConfigError(f"{run_dir} holds a run of {recipe}, not of "
+                          f"{' or '.join(ENSEMBLE_RECIPES)}")
+    importlib.import_module(recipe)  # registers the environments the recipe offers
+    config = load_config(EnsembleDQNConfig, config_file)
+    if config.algo == "dqn":
+        raise ConfigError(f"{run_dir} holds a DQN run: one head, no ensemble to inspect")
+    loss, policy, greedy, _ = build_agent(config, make_ensemble_env(config))
+    buffer = make_buffer(config)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    try:
+        counters = load_checkpoint(checkpoint, checkpointed(loss, policy, optimizer, buffer))
+    except CheckpointError as error:
+        raise ConfigError(str(error)) from error
+    return RestoredRun(config=config, recipe=recipe, step=int(counters["frames"]), loss=loss,
+                       value=greedy[0], greedy=greedy, buffer=buffer)
+
+
 def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
     """Train, evaluate, log and checkpoint; return the metrics table."""
     out = prepare_run_dir(run, recipe)
@@ -162,11 +228,7 @@ def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
     # copied on the update count, which the checkpoint keeps (HardUpdate's own counter is not)
     target_updater = HardUpdate(loss, value_network_update_interval=1)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
-    masked_heads = {"dqn": 0, "bdqn": config.num_heads, "odqn": config.num_heads - 1}
-    transform = (BootstrapMasks(masked_heads[config.algo], config.mask_probability,
-                                seed=config.seed) if config.algo != "dqn" else None)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),
-                                    batch_size=config.batch_size, transform=transform)
+    buffer = make_buffer(config)
 
     def update_targets() -> None:
         target_updater.step()
@@ -177,8 +239,7 @@ def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
                            max_grad_norm=config.max_grad_norm, after_step=update_targets,
                            after_step_every=config.target_update_interval)
     train_online(env, policy, buffer, update,
-                 objects={"loss": loss, "policy": policy, "optimizer": optimizer,
-                          "buffer": buffer},
+                 objects=checkpointed(loss, policy, optimizer, buffer),
                  num_frames=config.num_frames, frames_per_batch=config.frames_per_batch,
                  updates_per_batch=config.updates_per_batch,
                  init_random_frames=config.init_random_frames, eval_every=config.eval_every,

@@ -11,6 +11,7 @@ from modules.ensembles import (
     EnsembleExplorationPolicy,
     EnsembleLinear,
     EnsembleQNetwork,
+    HeadPolicy,
     MajorityVotePolicy,
     action_values_of,
     masked_head_loss,
@@ -163,3 +164,21 @@ def test_majority_vote_excludes_the_exploration_head() -> None:
     assert MajorityVotePolicy(exploration_head=True)(td.clone())["action"].tolist() == [[0, 1, 0]]
     # with head 0 voting, actions 0 and 1 tie at two votes each: the lower index wins
     assert MajorityVotePolicy(exploration_head=False)(td)["action"].tolist() == [[1, 0, 0]]
+
+
+def test_head_policy_acts_on_one_head_with_or_without_the_exploration_head() -> None:
+    # head 0 (Q_E) prefers action 2 by 3; head 1 prefers action 0 by 1, head 2 action 1 by 4
+    q = torch.tensor([[[0.0, 0.0, 3.0], [1.0, 0.0, 0.0], [0.0, 4.0, 0.0]]])  # [1, 3, 3]
+    td = TensorDict({"action_value": q}, batch_size=[1])
+
+    def act(policy: HeadPolicy) -> list:
+        return policy(td.clone())["action"].tolist()
+
+    assert act(HeadPolicy(1)) == [[1, 0, 0]]
+    assert act(HeadPolicy(1, optimistic=True)) == [[0, 0, 1]]  # 1 + 0 < 0 + 3
+    assert act(HeadPolicy(2, optimistic=True)) == [[0, 1, 0]]  # Q_E's 3 < head 2's gap 4
+    assert act(HeadPolicy(0)) == [[0, 0, 1]]
+    with pytest.raises(ValueError, match="head 0 is Q_E"):
+        HeadPolicy(0, optimistic=True)
+    with pytest.raises(ValueError, match="out of range"):
+        HeadPolicy(3)(td.clone())

@@ -19,7 +19,7 @@ RECIPES = sorted(f"recipes.{m.name}" for m in pkgutil.iter_modules(recipes.__pat
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # recipes that take seconds to minutes and write no checkpoint: they have no --resume
 WITHOUT_CHECKPOINTS = {"recipes.bench_odqn", "recipes.nopg_mountaincar_estimate",
-                       "recipes.oql_tabular"}
+                       "recipes.odqn_heads", "recipes.oql_tabular"}
 
 
 def test_recipes_are_discovered():
