@@ -184,7 +184,6 @@ class RestoredRun:
     """A finished (or stopped) ensemble run, rebuilt from its folder."""
 
     config: EnsembleDQNConfig
-    recipe: str
     step: int  # decisions collected when the checkpoint was written
     loss: BDQNLoss | ODQNLoss
     value: TensorDictModule  # observation -> action_value [*B, M, A]
@@ -198,7 +197,7 @@ def restore_run(run_dir: Path) -> RestoredRun:
     config_file, checkpoint = run_dir / "config.json", run_dir / CHECKPOINT_FILE
     for path in (config_file, checkpoint):
         if not path.is_file():
-            raise ConfigError(f"{run_dir} is not a finished ensemble-DQN run: no {path.name}")
+            raise ConfigError(f"{run_dir} holds no ensemble-DQN run: no {path.name}")
     recipe = json.loads(config_file.read_text()).get("recipe")
     if recipe not in ENSEMBLE_RECIPES:
         raise ConfigError(f"{run_dir} holds a run of {recipe}, not of "
@@ -214,8 +213,8 @@ def restore_run(run_dir: Path) -> RestoredRun:
         counters = load_checkpoint(checkpoint, checkpointed(loss, policy, optimizer, buffer))
     except CheckpointError as error:
         raise ConfigError(str(error)) from error
-    return RestoredRun(config=config, recipe=recipe, step=int(counters["frames"]), loss=loss,
-                       value=greedy[0], greedy=greedy, buffer=buffer)
+    return RestoredRun(config=config, step=int(counters["frames"]), loss=loss, value=greedy[0],
+                       greedy=greedy, buffer=buffer)
 
 
 def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
