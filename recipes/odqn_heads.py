@@ -18,12 +18,12 @@ take if the training episodes were as long as these: ``chi L_o / (chi L_o + (1 -
 with ``L_o``, ``L_h`` the mean lengths of the optimistic and the plain head episodes.
 
 On the states of the run's replay memory it measures how far apart a head's action values
-are, how far the heads agree and how far ``Q_E`` moves them: ``buffer/action_gap``, the
-ordinary heads' best minus second-best action value (mean over states and heads);
-``buffer/vote_share``, the share of the ordinary heads that vote for the majority's action
-(mean over states); ``buffer/q_e_mean`` and ``buffer/q_e_action_range``
-(``max_a Q_E - min_a Q_E``); ``buffer/actions_changed_by_q_e``, the fraction of (state, head)
-pairs whose greedy action ``Q_E`` changes.
+are, how far the heads agree and how far ``Q_E`` moves them: ``buffer/q_mean``, the ordinary
+heads' mean action value; ``buffer/action_gap``, their best minus second-best action value
+(mean over states and heads); ``buffer/vote_share``, the share of the ordinary heads that vote
+for the majority's action (mean over states); ``buffer/q_e_mean`` and
+``buffer/q_e_action_range`` (``max_a Q_E - min_a Q_E``); ``buffer/actions_changed_by_q_e``,
+the fraction of (state, head) pairs whose greedy action ``Q_E`` changes.
 
 Outputs: ``heads.csv`` (one row per policy: ``policy``, ``head`` (-1 for the vote),
 ``return_mean``, ``length_mean``), ``metrics.csv`` (one row at the run's step: the
@@ -46,7 +46,6 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 
 from modules.ensembles import HeadPolicy
-from modules.odqn import ODQNLoss
 from pipeline.config import RecipeConfig, Run, apply_preset, param, parse_cli, require
 from pipeline.errors import run_cli
 from pipeline.evaluation import evaluate_episodes
@@ -143,7 +142,7 @@ def summary(table: pd.DataFrame, restored: RestoredRun) -> dict[str, float]:
             row[f"eval/{name}/return_min"] = group.return_mean.min()
             row[f"eval/{name}/return_max"] = group.return_mean.max()
         row[f"eval/{name}/length_mean"] = group.length_mean.mean()
-    optimistic = isinstance(restored.loss, ODQNLoss)
+    optimistic = restored.config.algo == "odqn"
     if optimistic:
         row["eval/optimistic_step_share"] = optimistic_step_share(
             restored.config.chi, row["eval/optimistic/length_mean"],
