@@ -189,6 +189,7 @@ class RestoredRun:
     value: TensorDictModule  # observation -> action_value [*B, M, A]
     greedy: TensorDictSequential  # the majority vote the run was evaluated with
     buffer: TensorDictReplayBuffer
+    env: EnvBase  # the run's environment, unseeded, as its evaluation one
 
 
 def restore_run(run_dir: Path) -> RestoredRun:
@@ -206,7 +207,8 @@ def restore_run(run_dir: Path) -> RestoredRun:
     config = load_config(EnsembleDQNConfig, config_file)
     if config.algo == "dqn":
         raise ConfigError(f"{run_dir} holds a DQN run: one head, no ensemble to inspect")
-    loss, policy, greedy, _ = build_agent(config, make_ensemble_env(config))
+    env = make_ensemble_env(config)
+    loss, policy, greedy, _ = build_agent(config, env)
     buffer = make_buffer(config)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
     try:
@@ -214,7 +216,7 @@ def restore_run(run_dir: Path) -> RestoredRun:
     except CheckpointError as error:
         raise ConfigError(str(error)) from error
     return RestoredRun(config=config, step=int(counters["frames"]), loss=loss, value=greedy[0],
-                       greedy=greedy, buffer=buffer)
+                       greedy=greedy, buffer=buffer, env=env)
 
 
 def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:

@@ -56,7 +56,6 @@ from recipes._ensemble_dqn import (
     EVAL_MAX_STEPS,
     EVAL_SEED_OFFSET,
     RestoredRun,
-    make_ensemble_env,
     restore_run,
 )
 
@@ -116,7 +115,6 @@ def play_heads(restored: RestoredRun, episodes: int) -> pd.DataFrame:
     """The table of ``heads.csv``: the vote, each ordinary head, and (ODQN) each with Q_E."""
     config = restored.config
     optimistic = config.algo == "odqn"
-    env = make_ensemble_env(config)
     policies = [("vote", -1, restored.greedy)]
     for head in range(1 if optimistic else 0, config.num_heads):
         policies.append(("head", head, TensorDictSequential(restored.value, HeadPolicy(head))))
@@ -125,8 +123,8 @@ def play_heads(restored: RestoredRun, episodes: int) -> pd.DataFrame:
                 restored.value, HeadPolicy(head, optimistic=True))))
     rows = []
     for name, head, policy in policies:
-        played = evaluate_episodes(env, policy, episodes=episodes, max_steps=EVAL_MAX_STEPS,
-                                   seed=config.seed + EVAL_SEED_OFFSET)
+        played = evaluate_episodes(restored.env, policy, episodes=episodes,
+                                   max_steps=EVAL_MAX_STEPS, seed=config.seed + EVAL_SEED_OFFSET)
         rows.append(dict(policy=name, head=head, return_mean=played.returns.mean().item(),
                          length_mean=played.lengths.double().mean().item()))
     return pd.DataFrame(rows)
