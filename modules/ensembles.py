@@ -153,14 +153,16 @@ class EnsembleExplorationPolicy(TensorDictModuleBase):
     per episode.
 
     Reads ``action_value [*B, M, A]`` and ``is_init [*B, 1]`` (episodes that start now), writes
-    a one-hot ``action [*B, A]``. With ``exploration_head=True`` head 0 is ``Q_E`` and ``i`` is
-    drawn from heads ``1..M-1``, ``psi = 1`` with probability ``chi``; otherwise ``i`` is drawn
-    from all heads and ``psi = 0`` (bootstrapped DQN). The drawn heads are part of the state
-    dict, so a checkpoint resumes mid-episode.
+    a one-hot ``action [*B, A]`` and the episode's flag ``optimistic [*B, 1]`` (``psi``, bool),
+    which a collected batch then carries, so that the optimistic steps and episodes can be told
+    apart. With ``exploration_head=True`` head 0 is ``Q_E`` and ``i`` is drawn from heads
+    ``1..M-1``, ``psi = 1`` with probability ``chi``; otherwise ``i`` is drawn from all heads and
+    ``psi = 0`` (bootstrapped DQN). The drawn heads are part of the state dict, so a checkpoint
+    resumes mid-episode.
     """
 
     in_keys = ["action_value", "is_init"]
-    out_keys = ["action"]
+    out_keys = ["action", "optimistic"]
 
     def __init__(self, *, exploration_head: bool, chi: float = 0.25, seed: int = 0) -> None:
         super().__init__()
@@ -189,6 +191,7 @@ class EnsembleExplorationPolicy(TensorDictModuleBase):
         values = values.squeeze(-2)  # [*B, A]
         if self.exploration_head:
             values = values + self.optimistic.unsqueeze(-1) * q[..., 0, :]
+        tensordict.set("optimistic", self.optimistic.unsqueeze(-1).clone())
         return tensordict.set("action", _one_hot_argmax(values))
 
     def get_extra_state(self) -> dict:

@@ -55,13 +55,17 @@ def train_online(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase
                  eval_every: int, evaluate: Callable[[], torch.Tensor], seed: int, out: Path,
                  run: Run, desc: str = "train",
                  after_batch: Callable[[int], None] | None = None,
+                 batch_stats: Callable[[TensorDictBase], dict[str, list[float]]] | None = None,
                  row_extras: Callable[[], dict[str, float]] | None = None) -> None:
     """Collect ``num_frames`` steps of ``policy`` in ``env``, training as they come.
 
     ``after_batch(frames)`` is called with the size of each collected batch (an annealed
-    exploration schedule steps there). Each evaluation logs, at the step count, the means since
-    the last row of every scalar ``update`` returned (``train/<name>``) and of the finished
-    training episodes' return (``train/episode_return``), ``row_extras()``, ``train/updates``,
+    exploration schedule steps there). ``batch_stats(batch)`` returns, by name, values read
+    from each collected batch (one per step or per finished episode, possibly none). Each
+    evaluation logs, at the step count, the means since the last row of every scalar
+    ``update`` returned and of every ``batch_stats`` value (``train/<name>``; a name with no
+    value since the last row is left out of it) and of the finished training episodes' return
+    (``train/episode_return``), ``row_extras()``, ``train/updates``,
     ``eval/return_mean`` and ``eval/return_std`` of ``evaluate()``'s returns, ``time/elapsed_s``
     and ``time/fps``; then ``objects`` (modules, optimisers, the buffer) are checkpointed.
     """
@@ -86,6 +90,8 @@ def train_online(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase
             if after_batch is not None:
                 after_batch(batch.numel())
             stats.add_episodes(batch)
+            if batch_stats is not None:
+                stats.add_values(batch_stats(batch))
             if counters["frames"] >= init_random_frames:
                 for _ in range(updates_per_batch):
                     counters["updates"] += 1
@@ -108,7 +114,8 @@ def train_online(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase
 
 
 class _TrainStats:
-    """Means of the update scalars and finished-episode returns since the last log row."""
+    """Means of the update scalars, batch statistics and finished-episode returns since the
+    last log row."""
 
     def __init__(self) -> None:
         self.values: dict[str, list[float]] = {}
@@ -117,6 +124,11 @@ class _TrainStats:
     def add_scalars(self, values: dict[str, float]) -> None:
         for name, value in values.items():
             self.values.setdefault(name, []).append(value)
+
+    def add_values(self, values: dict[str, list[float]]) -> None:
+        for name, more in values.items():
+            if more:
+                self.values.setdefault(name, []).extend(more)
 
     def add_episodes(self, batch: TensorDictBase) -> None:
         done = batch["next", "done"].squeeze(-1)  # [frames_per_batch]

@@ -11,6 +11,11 @@ online loop (``pipeline.online.train_online``):
   initialised near 0), ``num_heads - 1`` ordinary heads; per episode an ordinary head is drawn
   and acts optimistically (``argmax Q_i + Q_E``) with probability ``chi``; eta adapted at each
   target update from the KL violations (``iota_max``), or fixed with ``adaptive_eta=False``.
+  Each row also logs the share of the steps since the last row taken optimistically
+  (``train/optimistic_step_share``, 0 during the first ``init_random_frames``) and the mean
+  return of the training episodes that ended since then, optimistic and not
+  (``train/optimistic_episode_return``, ``train/head_episode_return``; an episode that ends
+  within the random first steps counts as a plain one).
 
 The ensembles are one ``modules.ensembles.EnsembleQNetwork`` (the heads in one batched call),
 their replay buffer draws a Bernoulli(``mask_probability``) bootstrap mask per transition and
@@ -32,6 +37,7 @@ from typing import Literal
 
 import pandas as pd
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, InitTracker
@@ -219,6 +225,18 @@ def restore_run(run_dir: Path) -> RestoredRun:
                        greedy=greedy, buffer=buffer, env=env)
 
 
+def behaviour_stats(batch: TensorDictBase) -> dict[str, list[float]]:
+    """ODQN's behaviour in a collected batch: whether each step acted optimistically, and the
+    returns of the episodes that ended in it, split by their flag (``psi`` is drawn at an
+    episode's first step and kept to its last)."""
+    optimistic = batch["optimistic"].reshape(-1)  # [frames]
+    done = batch["next", "done"].reshape(-1)  # [frames]
+    returns = batch["next", "episode_reward"].reshape(-1)  # [frames]
+    return {"optimistic_step_share": optimistic.float().tolist(),
+            "optimistic_episode_return": returns[done & optimistic].tolist(),
+            "head_episode_return": returns[done & ~optimistic].tolist()}
+
+
 def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
     """Train, evaluate, log and checkpoint; return the metrics table."""
     out = prepare_run_dir(run, recipe)
@@ -249,6 +267,7 @@ def train(config: EnsembleDQNConfig, run: Run, recipe: str) -> pd.DataFrame:
                                                   seed=config.seed + EVAL_SEED_OFFSET),
                  seed=config.seed, out=out, run=run, desc=recipe.split(".")[-1],
                  after_batch=explore.step,
+                 batch_stats=behaviour_stats if config.algo == "odqn" else None,
                  row_extras=lambda: {"train/epsilon": float(explore.eps)})
     plot_learning_curves([[out / METRICS_FILE]], "eval/return_mean",
                          out_png=out / "learning_curve.png", labels=[LABELS[config.algo]],

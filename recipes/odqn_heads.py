@@ -15,7 +15,9 @@ greedy episodes from the run's own evaluation start states with
 
 ``eval/optimistic_step_share`` is the share of behaviour steps that optimistic episodes would
 take if the training episodes were as long as these: ``chi L_o / (chi L_o + (1 - chi) L_h)``
-with ``L_o``, ``L_h`` the mean lengths of the optimistic and the plain head episodes.
+with ``L_o``, ``L_h`` the mean lengths of the optimistic and the plain head episodes. The
+training run's own ``train/optimistic_step_share`` (in its ``metrics.csv``) measures the share
+of its behaviour steps directly.
 
 On the states of the run's replay memory it measures how far apart a head's action values
 are, how far the heads agree and how far ``Q_E`` moves them: ``buffer/q_mean``, the ordinary

@@ -132,6 +132,26 @@ def _action_encodes_head_and_psi(batch: int) -> torch.Tensor:
     return q
 
 
+def test_exploration_policy_writes_the_episode_flag_it_acts_on() -> None:
+    """``optimistic`` is the drawn ``psi`` (the parity of the encoded action), kept through the
+    episode; without an exploration head it is always False."""
+    batch = 16
+    policy = EnsembleExplorationPolicy(exploration_head=True, chi=0.5, seed=5)
+    flags = []
+    for is_init in (True, False, False):
+        td = policy(TensorDict({"action_value": _action_encodes_head_and_psi(batch),
+                                "is_init": torch.full((batch, 1), is_init)}, [batch]))
+        assert td["optimistic"].shape == (batch, 1) and td["optimistic"].dtype == torch.bool
+        assert td["optimistic"].squeeze(-1).tolist() == [
+            a % 2 == 1 for a in td["action"].argmax(-1).tolist()]
+        flags.append(td["optimistic"].squeeze(-1).tolist())
+    assert flags[0] == flags[1] == flags[2] and 0 < sum(flags[0]) < batch
+    bootstrapped = EnsembleExplorationPolicy(exploration_head=False, seed=5)
+    td = bootstrapped(TensorDict({"action_value": _action_encodes_head_and_psi(batch),
+                                  "is_init": torch.ones(batch, 1, dtype=torch.bool)}, [batch]))
+    assert not td["optimistic"].any()
+
+
 def test_exploration_policy_state_dict_resumes_the_draws() -> None:
     """A policy loaded mid-episode keeps the episode's head and psi and draws the next
     episodes' as the uninterrupted policy does."""

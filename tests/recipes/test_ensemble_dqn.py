@@ -6,6 +6,7 @@ import torch
 
 from pipeline import online
 from recipes import odqn_acrobot, odqn_cartpole_sparse
+from recipes._ensemble_dqn import restore_run
 from tests.recipes.resume_check import (
     assert_crash_and_resume_match,
     assert_same_metrics,
@@ -41,6 +42,29 @@ def test_odqn_logs_its_bonus_and_adapts_eta(tmp_path):
     assert (metrics["train/eta"] != 1.0).all()
     fixed = run(odqn_acrobot, tmp_path / "fixed", "--algo", "odqn", "--adaptive-eta", "false")
     assert (fixed["train/eta"] == 1.0).all()
+
+
+def test_odqn_logs_the_share_of_optimistic_steps_and_the_returns_of_each_kind(tmp_path):
+    """The logged behaviour statistics repeat what the replay memory holds: with one row over
+    the whole run and a memory as long, its ``optimistic`` flags and ended episodes."""
+    metrics = run(odqn_acrobot, tmp_path, "--algo", "odqn", "--chi", "0.5", "--seed", "1",
+                  "--num-frames", "1200", "--eval-every", "1200", "--buffer-size", "1200")
+    row = metrics.iloc[-1]
+    memory = restore_run(tmp_path).buffer.storage
+    steps = memory.get(slice(0, len(memory)))  # [1200], in the order collected
+    optimistic = steps["optimistic"].reshape(-1)
+    done = steps["next", "done"].reshape(-1)
+    returns = steps["next", "episode_reward"].reshape(-1)
+    assert not optimistic[:200].any()  # the random first steps
+    assert row["train/optimistic_step_share"] == pytest.approx(optimistic.float().mean().item())
+    assert 0 < row["train/optimistic_step_share"] < 1
+    # Acrobot's 500-step limit ends two episodes, one of each kind with this seed
+    assert done.nonzero().flatten().tolist() == [499, 999]
+    assert optimistic[[499, 999]].tolist() in ([True, False], [False, True])
+    assert row["train/optimistic_episode_return"] == returns[done & optimistic].item()
+    assert row["train/head_episode_return"] == returns[done & ~optimistic].item()
+    bdqn = run(odqn_acrobot, tmp_path / "bdqn", "--algo", "bdqn")
+    assert not any("optimistic" in column for column in bdqn.columns)
 
 
 @pytest.mark.parametrize("algo", ["bdqn", "odqn"])
