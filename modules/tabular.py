@@ -25,7 +25,8 @@ or ``act`` takes one transition or state per run (tensors of shape ``[R]``).
   cell across them is multiplied by exactly ``(1 - alpha)^n`` (Theorem 9, eq. 7.12).
   ``ordinary_target="own"`` (an ablation) moves each ordinary head towards its own
   ``r + gamma max_a' Q~_k(s', a')`` instead, the form of the deep loss (eq. 7.13); Theorem 9
-  then no longer holds.
+  then no longer holds. ``q_e_init`` (an ablation) starts every entry of ``Q_E`` at that
+  value instead of 0.
 
 Behaviour is epsilon-greedy (``epsilon = 0.01``), step size ``alpha = 0.15`` (Table D.1);
 ties between actions are broken uniformly at random. ``greedy_action`` (evaluation) takes
@@ -246,12 +247,14 @@ def bootstrapped_q_learning(num_states: int, num_actions: int, *, num_tables: in
 
 
 def optimistic_q_learning(num_states: int, num_actions: int, *, num_tables: int = 10,
-                          eta: float = OQL_ETA, ordinary_target: str = "shared", runs: int = 1,
-                          seed: int = 0, **kwargs) -> OptimisticQLearning:
-    """OQL: ``Q_E`` (table 0) at 0 and ``num_tables - 1`` ordinary heads from ``N(0, 2^2)``."""
+                          eta: float = OQL_ETA, ordinary_target: str = "shared",
+                          q_e_init: float = 0.0, runs: int = 1, seed: int = 0,
+                          **kwargs) -> OptimisticQLearning:
+    """OQL: ``Q_E`` (table 0) at ``q_e_init`` (the thesis's 0) and ``num_tables - 1`` ordinary
+    heads from ``N(0, 2^2)``."""
     generator = torch.Generator().manual_seed(seed)
     tables = _normal_tables(runs, num_tables, num_states, num_actions, generator)
-    tables[:, 0] = 0.0
+    tables[:, 0] = float(q_e_init)
     return OptimisticQLearning(tables, eta=eta, ordinary_target=ordinary_target,
                                generator=generator, **kwargs)
 

@@ -96,6 +96,8 @@ class OQLTabularConfig(RecipeConfig):
     ordinary_target: Literal["shared", "own"] = param(
         "shared", "OQL's ordinary heads: the shared ensemble target of eq. 7.9, or each its "
                   "own max as in eq. 7.13 (an ablation).")
+    q_e_init: float = param(0.0, "OQL: the initial value of every entry of Q_E (the thesis's "
+                                 "0; another value is an ablation).")
     eval_every: int = param(1_000, "Steps between greedy evaluations.")
     eval_episodes: int = param(1, "Greedy episodes per run and evaluation.")
 
@@ -149,7 +151,7 @@ def make_agent(algo: str, config: OQLTabularConfig, env: FiniteMDPEnv,
                                        head_draw=config.head_draw, **common)
     return optimistic_q_learning(*sizes, num_tables=config.num_tables, eta=config.eta,
                                  ordinary_target=config.ordinary_target,
-                                 head_draw=config.head_draw, **common)
+                                 q_e_init=config.q_e_init, head_draw=config.head_draw, **common)
 
 
 class Learner:

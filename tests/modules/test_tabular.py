@@ -180,6 +180,13 @@ def test_heads_act_per_episode_and_oql_acts_optimistically() -> None:
     assert seen_heads == {1, 2}  # Q_E never acts alone
 
 
+def test_q_e_init_sets_only_the_exploration_table() -> None:
+    default = optimistic_q_learning(5, 3, num_tables=4, runs=2, seed=7)
+    lifted = optimistic_q_learning(5, 3, num_tables=4, runs=2, seed=7, q_e_init=2.5)
+    assert (default.tables[:, 0] == 0).all() and (lifted.tables[:, 0] == 2.5).all()
+    assert torch.equal(default.tables[:, 1:], lifted.tables[:, 1:])  # the same ordinary draws
+
+
 @pytest.mark.parametrize("factory", [bootstrapped_q_learning, optimistic_q_learning])
 def test_head_draw_run_keeps_each_runs_first_head(factory) -> None:
     per_run = factory(1, 2, num_tables=10, runs=16, seed=3, head_draw="run")
