@@ -122,8 +122,7 @@ class _TrainStats:
         self.episode_returns: list[float] = []
 
     def add_scalars(self, values: dict[str, float]) -> None:
-        for name, value in values.items():
-            self.values.setdefault(name, []).append(value)
+        self.add_values({name: [value] for name, value in values.items()})
 
     def add_values(self, values: dict[str, list[float]]) -> None:
         for name, more in values.items():
