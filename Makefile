@@ -13,8 +13,8 @@ setup:
 test:  # one worker process per core (pytest-xdist)
 	$(PYTHON) -m pytest -q -n auto
 
-test-slow:
-	$(PYTHON) -m pytest -q -m slow
+test-slow:  # one worker per core, each test on one torch thread (tests/conftest.py)
+	$(PYTHON) -m pytest -q -m slow -n auto
 
 lint:
 	$(PYTHON) -m ruff check pipeline modules recipes tests

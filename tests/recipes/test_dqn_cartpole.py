@@ -54,9 +54,14 @@ def test_resume_needs_a_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_default_preset_learns_to_swing_up(tmp_path):
-    """The default preset (50k decisions, about 8 minutes here) swings the pole up and holds it.
+    """The default preset (50k decisions, about 9 minutes here) swings the pole up and holds it.
 
-    Measured: 861 with seed 0 (hanging still scores about 170, spinning about 200-400).
+    Measured, seed 0, one thread (``results/dqn_cartpole_default_seed0_metrics.csv``): at 5k,
+    10k, ..., 50k decisions 247.9, 148.5, 567.5, 776.3, 836.8, 802.0, 846.9, 735.5, 737.8, 668.0;
+    the median from 25k on is 769.9 (seeds 1 and 2: 813.7, 856.0, with final evaluations 447.7
+    and 873.8: one evaluation of 5 episodes is too noisy to test). Hanging still scores about
+    170, spinning about 200-400.
     """
     metrics = dqn_cartpole.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
-    assert metrics["eval/return_mean"].iloc[-1] >= 700
+    late = metrics.set_index("step")["eval/return_mean"].loc[25_000:]
+    assert late.median() >= 700

@@ -115,11 +115,11 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
 
 @pytest.mark.slow
 def test_odqn_learns_to_swing_acrobot_up(tmp_path):
-    """ODQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~4-8 min).
+    """ODQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~9 min).
 
-    Measured (the default run's evaluations every 2500 steps, 5 greedy episodes each):
-    -271.6 at 2.5k, then from 25k to 50k -126.2, -130.6, -99.6, -92.8, -112.6, -97.8, -96.4,
-    -99.4, -74.2, -83.8, -422.8 (median -99.4); a policy that never swings up scores -500.
+    Measured, one thread (evaluations every 2500 steps, 5 greedy episodes each): -271.6 at
+    2.5k, then from 25k to 50k -106.0, -96.6, -119.0, -88.2, -88.4, -115.2, -174.0, -273.2,
+    -86.4, -100.0, -80.2 (median -100.0); a policy that never swings up scores -500.
     """
     metrics = odqn_acrobot.main(["--algo", "odqn", "--num-frames", "50000", "--out",
                                  str(tmp_path), "--no-progress"])

@@ -18,7 +18,8 @@ def test_paper_preset_restores_table_b5():
 @pytest.mark.slow
 def test_nopg_d_balances_from_3000_random_transitions(tmp_path):
     """Seed 2, the default preset (3000 random transitions, cart started in +-0.5, 500
-    updates): measured 975.8 (the median over seeds 0-4 is 990.0, over seeds 5-9 994.3:
-    ``results/nopg_cartpole_3000_default.csv``)."""
+    updates): measured 990.0 with one thread or two; 975.8 on the machine of
+    ``results/nopg_cartpole_3000_default.csv``, whose median over seeds 0-4 is 990.0 and over
+    seeds 5-9 994.3."""
     metrics = nopg_cartpole.main(["--seed", "2", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 900

@@ -87,7 +87,7 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(backend, tmp_path, 
 
 @pytest.mark.slow
 def test_nopg_d_beats_the_demonstrations_it_learns_from(tmp_path):
-    """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2); measured 93.2 (see the
-    note of issue 4), above the best of all ten demonstrations (90.9)."""
+    """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2); measured, one thread:
+    93.2 in 71.7 steps on average, above the best of all ten demonstrations (90.9)."""
     metrics = nopg_mountaincar.main(["--seed", "3", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 90.9

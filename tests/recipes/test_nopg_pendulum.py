@@ -64,6 +64,7 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypat
 
 @pytest.mark.slow
 def test_nopg_d_swings_up_from_450_grid_samples(tmp_path):
-    """Thesis 5.3.4: 450 uniform samples solve the swing-up (measured: see the note)."""
+    """Thesis 5.3.4: 450 uniform samples solve the swing-up. Measured, one thread: -381.6 after
+    1500 updates (-404.9 after 250); a pendulum left hanging scores -500 pi^2 = -4934.8."""
     metrics = nopg_pendulum.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= -420

@@ -85,10 +85,11 @@ def test_mountaincar_smoke_runs_on_the_gym_task_and_is_deterministic(agent, tmp_
 
 @pytest.mark.slow
 def test_td3_default_preset_balances(tmp_path):
-    """TD3, the default preset (50k environment steps, about 12 minutes here), seed 0.
+    """TD3, the default preset (50k environment steps, about 17 minutes here), seed 0.
 
-    Measured: final greedy return 999.3 (at steps 5k, 10k, ..., 50k: 141.6, 234.0, 466.5,
-    506.3, 559.4, 573.0, 680.0, 779.7, 972.7, 999.3; uniformly random forces score about 330).
+    Measured, one thread: final greedy return 997.1 (at steps 5k, 10k, ..., 50k: 141.6, 298.9,
+    381.9, 515.8, 683.6, 702.9, 852.5, 989.0, 996.3, 997.1; uniformly random forces score about
+    330).
     """
     metrics = online_baselines.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 950
