@@ -168,9 +168,13 @@ def load_config(cls: type[C], path: str | Path) -> C:
     return cls(**values)
 
 
-def save_config(config: RecipeConfig, path: str | Path, *, preset: str, recipe: str) -> None:
-    """Write the resolved config to ``path`` atomically (a kill never leaves half a file)."""
-    payload = {"recipe": recipe, "preset": preset, "config": config.to_dict()}
+def save_config(config: RecipeConfig, path: str | Path, *, preset: str, recipe: str,
+                machine: Mapping[str, Any] | None = None) -> None:
+    """Write the resolved config to ``path`` atomically (a kill never leaves half a file), with
+    the ``machine`` it runs on when given (see :func:`pipeline.run_dir.machine_record`)."""
+    payload: dict[str, Any] = {"recipe": recipe, "preset": preset, "config": config.to_dict()}
+    if machine is not None:
+        payload["machine"] = dict(machine)
     write_text_atomic(Path(path), json.dumps(payload, indent=2, sort_keys=True) + "\n")
 
 

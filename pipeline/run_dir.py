@@ -2,7 +2,7 @@
 
 Layout of ``DIR``::
 
-    DIR/config.json      the resolved config (recipe, preset, every field)
+    DIR/config.json      the resolved config (recipe, preset, every field) and the machine
     DIR/metrics.csv      one row per logged step (see :mod:`pipeline.logging`)
     DIR/checkpoint.pt    the last checkpoint (see :mod:`pipeline.checkpoint`)
     DIR/*.png            plots
@@ -12,13 +12,22 @@ A fresh run refuses a folder that already holds results (a checkpoint, a logged 
 ``metrics.csv`` or any other file but the launcher's ``log.txt``) unless asked to overwrite it,
 so results are never lost by a mistyped ``--out``; what a run that stopped before logging
 anything left (``config.json``, a ``metrics.csv`` header) is replaced without asking. A resumed
-run must have the config it was started with.
+run must have the config it was started with; it may run on another machine.
+
+The machine record (:func:`machine_record`) holds what a run's figures depend on beyond its
+config and seed: torch's thread count, which orders its float sums, the library versions and the
+processor, whose instruction set picks the math kernels. The same seed and config repeat a run's
+metrics exactly where these agree.
 """
 
 from __future__ import annotations
 
 import json
+import platform
+from importlib import metadata
 from pathlib import Path
+
+import torch
 
 from pipeline.config import ConfigError, Run, save_config
 
@@ -52,8 +61,31 @@ def prepare_run_dir(run: Run, recipe: str) -> Path:
                           "to start over, or another --out")
     for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE):
         (out / name).unlink(missing_ok=True)
-    save_config(run.config, config_path, preset=run.preset, recipe=recipe)
+    save_config(run.config, config_path, preset=run.preset, recipe=recipe,
+                machine=machine_record())
     return out
+
+
+def machine_record() -> dict[str, str | int]:
+    """torch's thread count, the versions of Python, torch, torchrl and tensordict, and the
+    processor's model name, as this process has them now."""
+    record: dict[str, str | int] = {"torch_threads": torch.get_num_threads(),
+                                    "python": platform.python_version()}
+    for package in ("torch", "torchrl", "tensordict"):
+        record[package] = metadata.version(package)
+    record["processor"] = _processor_name()
+    return record
+
+
+def _processor_name() -> str:
+    """The first ``model name`` of ``/proc/cpuinfo`` (Linux), else what :mod:`platform` says."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def held_results(out: Path) -> list[str]:

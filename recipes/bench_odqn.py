@@ -144,9 +144,9 @@ def time_updates(config: BenchODQNConfig) -> dict[str, dict[str, float]]:
 
 
 def bench(config: BenchODQNConfig, run: Run) -> pd.DataFrame:
-    out = prepare_run_dir(run, RECIPE)
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
+    out = prepare_run_dir(run, RECIPE)
     rows, start = [], time.perf_counter()
     load_before = os.getloadavg()[0]
     figures = time_updates(config)

@@ -1,10 +1,13 @@
 """pipeline/run_dir.py: which folders a fresh run may take, and what --resume needs."""
 
 import json
+import platform
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 import pytest
+import torch
 
 from pipeline.config import ConfigError, RecipeConfig, Run, param
 from pipeline.run_dir import (
@@ -102,3 +105,29 @@ def test_resume_without_a_checkpoint_says_what_to_do_instead(tmp_path):
     with pytest.raises(ConfigError, match=r"has no checkpoint.pt to resume from \(it holds "
                                           r"metrics.csv: pass --overwrite to start over"):
         prepare_run_dir(run_in(out, resume=True), RECIPE)
+
+
+def test_config_records_the_thread_count_versions_and_processor_of_the_run(tmp_path):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        prepare_run_dir(run_in(tmp_path), RECIPE)
+    finally:
+        torch.set_num_threads(threads)
+    machine = json.loads((tmp_path / CONFIG_FILE).read_text())["machine"]
+    assert machine["torch_threads"] == 1
+    assert machine["python"] == platform.python_version()
+    assert machine["torch"] == torch.__version__
+    assert machine["torchrl"] == metadata.version("torchrl")
+    assert machine["tensordict"] == metadata.version("tensordict")
+    assert isinstance(machine["processor"], str) and machine["processor"]
+
+
+def test_resume_accepts_a_run_started_on_another_machine(tmp_path):
+    started(tmp_path, rows=1, checkpoint=True)
+    config_path = tmp_path / CONFIG_FILE
+    saved = json.loads(config_path.read_text())
+    saved["machine"] = {**saved["machine"], "torch_threads": 64, "processor": "elsewhere"}
+    config_path.write_text(json.dumps(saved))
+    assert prepare_run_dir(run_in(tmp_path, resume=True), RECIPE) == tmp_path
+    assert json.loads(config_path.read_text())["machine"]["processor"] == "elsewhere"

@@ -50,6 +50,7 @@ def test_recipe_smoke_preset_runs_from_the_command_line(recipe, tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert config["recipe"] == recipe and config["preset"] == "smoke"
     assert config["config"]["seed"] == 0
+    assert config["machine"]["torch_threads"] >= 1
     plots = sorted(out.glob("*.png"))
     assert plots, f"{recipe} wrote no plot"
     assert all(p.read_bytes()[:8] == PNG_MAGIC for p in plots)
