@@ -10,10 +10,10 @@ setup:
 	$(PYTHON) -m pip install torch==2.13.0
 	$(PYTHON) -m pip install -e '.[dev]'
 
-test:  # one worker process per core (pytest-xdist)
+test:  # one worker process per core (pytest-xdist), each on one torch thread (tests/conftest.py)
 	$(PYTHON) -m pytest -q -n auto
 
-test-slow:  # one worker per core, each test on one torch thread (tests/conftest.py)
+test-slow:  # the same way
 	$(PYTHON) -m pytest -q -m slow -n auto
 
 lint:

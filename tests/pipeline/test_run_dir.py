@@ -109,13 +109,13 @@ def test_resume_without_a_checkpoint_says_what_to_do_instead(tmp_path):
 
 def test_config_records_the_thread_count_versions_and_processor_of_the_run(tmp_path):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads + 1)
     try:
         prepare_run_dir(run_in(tmp_path), RECIPE)
     finally:
         torch.set_num_threads(threads)
     machine = json.loads((tmp_path / CONFIG_FILE).read_text())["machine"]
-    assert machine["torch_threads"] == 1
+    assert machine["torch_threads"] == threads + 1
     assert machine["python"] == platform.python_version()
     assert machine["torch"] == torch.__version__
     assert machine["torchrl"] == metadata.version("torchrl")
