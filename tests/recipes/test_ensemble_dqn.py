@@ -115,7 +115,7 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
 
 @pytest.mark.slow
 def test_odqn_learns_to_swing_acrobot_up(tmp_path):
-    """ODQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~9 min).
+    """ODQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~5 min).
 
     Measured, one thread (evaluations every 2500 steps, 5 greedy episodes each): -271.6 at
     2.5k, then from 25k to 50k -106.0, -96.6, -119.0, -88.2, -88.4, -115.2, -174.0, -273.2,

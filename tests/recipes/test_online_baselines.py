@@ -85,7 +85,7 @@ def test_mountaincar_smoke_runs_on_the_gym_task_and_is_deterministic(agent, tmp_
 
 @pytest.mark.slow
 def test_td3_default_preset_balances(tmp_path):
-    """TD3, the default preset (50k environment steps, about 17 minutes here), seed 0.
+    """TD3, the default preset (50k environment steps, about 13 minutes here), seed 0.
 
     Measured, one thread: final greedy return 997.1 (at steps 5k, 10k, ..., 50k: 141.6, 298.9,
     381.9, 515.8, 683.6, 702.9, 852.5, 989.0, 996.3, 997.1; uniformly random forces score about
