@@ -69,12 +69,9 @@ def prepare_run_dir(run: Run, recipe: str) -> Path:
 def machine_record() -> dict[str, str | int]:
     """torch's thread count, the versions of Python, torch, torchrl and tensordict, and the
     processor's model name, as this process has them now."""
-    record: dict[str, str | int] = {"torch_threads": torch.get_num_threads(),
-                                    "python": platform.python_version()}
-    for package in ("torch", "torchrl", "tensordict"):
-        record[package] = metadata.version(package)
-    record["processor"] = _processor_name()
-    return record
+    return {"torch_threads": torch.get_num_threads(), "python": platform.python_version(),
+            **{name: metadata.version(name) for name in ("torch", "torchrl", "tensordict")},
+            "processor": _processor_name()}
 
 
 def _processor_name() -> str:
