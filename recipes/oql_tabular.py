@@ -24,7 +24,9 @@ Outputs in ``--out``:
   1, taxi 15, frozen lake 1) was first observed, empty where it never was;
 - ``eval_returns.csv``: every run's greedy return at every evaluation;
 - ``learning_curves.png`` (greedy return, mean over runs with 95% t-interval),
-  ``training_return.png`` (the behaviour policy's episodes) and ``first_max_reward.png`` (box
+  ``training_return.png`` (the behaviour policy's episodes; an algorithm none of whose
+  episodes has ended by the last evaluation has no curve, and the figure is not written if
+  none has one) and ``first_max_reward.png`` (box
   plot of the steps before the largest reward is first observed, runs that never saw it
   counted in the labels), as the two rows of figure 7.3; ``states_tried.png`` (the states
   each algorithm has acted in, against steps).
@@ -284,11 +286,16 @@ def train(config: OQLTabularConfig, run: Run) -> pd.DataFrame:
              f"Behaviour-policy return on {title}, mean over the episodes of {config.seeds} runs"),
             ("states_tried", "states", "states_tried.png",
              f"States acted in on {title}, mean of {config.seeds} runs")):
-        plot_learning_curves(
-            [[metrics[["step", f"train/{algo}/{column}"]].set_axis(["step", label], axis=1)]
-             for algo in config.algos],
-            label, out_png=out / png, labels=[LABELS[algo] for algo in config.algos],
-            title=plot_title)
+        # a run shorter than an episode has no training return yet: such an algorithm has no
+        # curve there, and the figure is left out if none has
+        plotted = [algo for algo in config.algos
+                   if metrics[f"train/{algo}/{column}"].notna().any()]
+        if plotted:
+            plot_learning_curves(
+                [[metrics[["step", f"train/{algo}/{column}"]].set_axis(["step", label], axis=1)]
+                 for algo in plotted],
+                label, out_png=out / png, labels=[LABELS[algo] for algo in plotted],
+                title=plot_title)
     plot_first_max(first_max, config, out / "first_max_reward.png", title)
     return metrics
 

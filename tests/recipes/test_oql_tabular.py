@@ -73,6 +73,19 @@ def test_outputs_and_their_shapes(tmp_path) -> None:
     assert (tmp_path / "states_tried.png").is_file()
 
 
+def test_a_run_shorter_than_an_episode_writes_its_outputs_without_a_training_curve(
+        tmp_path) -> None:
+    # the 50-chain's episodes last 59 steps: after 30 no behaviour episode has ended
+    metrics = run_recipe(tmp_path, "--steps", "30", "--eval-every", "30", "--seeds", "2",
+                         "--algos", "ql", "oql")
+    assert metrics["train/ql/return_mean"].isna().all()
+    assert metrics["eval/ql/return_mean"].notna().all()
+    assert not (tmp_path / "training_return.png").exists()
+    for name in ("learning_curves.png", "states_tried.png", "first_max_reward.png",
+                 "first_max_reward.csv", "eval_returns.csv"):
+        assert (tmp_path / name).is_file(), name
+
+
 def test_same_seed_same_metrics(tmp_path) -> None:
     first = run_recipe(tmp_path / "a", "--preset", "smoke", "--env", "taxi", "--steps", "400")
     second = run_recipe(tmp_path / "b", "--preset", "smoke", "--env", "taxi", "--steps", "400")
@@ -104,20 +117,24 @@ def test_an_algorithm_run_alone_repeats_its_runs_among_the_others(tmp_path) -> N
                                   pd.read_csv(tmp_path / "oql" / "first_max_reward.csv"))
 
 
-def test_oql_finds_the_far_reward_of_a_short_chain_and_learns_to_go_there(tmp_path) -> None:
+def test_every_agent_learns_a_short_chain_and_oql_explores_it_better_than_ql(tmp_path) -> None:
     # 4-chain (start s2, reward 1 two moves right), 32 runs, 2000 steps. Finding the reward is
-    # easy (a uniform random walk finds it in 3 of 4 episodes); what is tested is that every OQL
-    # run finds it and that the greedy policies learned go there. Going right from s2 returns
-    # 12 (s4 reached at step 2 of 13), going left 13 / 1000. Measured: OQL found it in 32 runs,
-    # greedy return 9.38 (mean over runs); QL 26 runs, 7.13. The ensemble, not the
-    # exploration head, makes the difference here: OQL with eta = 1e-6 (no bonus) also finds it
-    # in 32 runs (greedy return 9.94).
+    # easy (a uniform random walk finds it in 3 of 4 episodes); what is tested is that every
+    # agent's greedy policy learns to go there, and that every OQL run finds it. Going right
+    # from s2 returns 12 (s4 reached at step 2 of 13), going left 13 / 1000. Measured, runs
+    # that found it and greedy return (mean over runs): QL 26, 7.13; OIQL 32, 9.38; BQL 32,
+    # 9.75; OQL 32, 9.38; before any step the greedy policies of the initial tables return
+    # 1.69-2.41. The ensemble, not the exploration head, makes OQL's difference from QL here:
+    # OQL with eta = 1e-6 (no bonus) also finds it in 32 runs (greedy return 9.94).
     metrics = run_recipe(tmp_path, "--chain-length", "4", "--seeds", "32", "--steps", "2000",
-                         "--eval-every", "2000", "--algos", "ql", "oql")
+                         "--eval-every", "2000", "--algos", "ql", "oiql", "bql", "oql")
     final = metrics.iloc[-1]
-    assert final["train/oql/found_max"] == 1.0
+    for algo in ("ql", "oiql", "bql", "oql"):
+        assert final[f"eval/{algo}/return_mean"] >= 0.5 * 12, algo
+    for algo in ("oiql", "bql", "oql"):
+        assert final[f"eval/{algo}/return_mean"] >= 0.7 * 12, algo
+        assert final[f"train/{algo}/found_max"] == 1.0, algo
     assert final["train/oql/found_max"] > final["train/ql/found_max"]
-    assert final["eval/oql/return_mean"] >= 0.6 * 12
     assert final["eval/oql/return_mean"] > final["eval/ql/return_mean"]
 
 
