@@ -1,5 +1,6 @@
 """recipes/odqn_acrobot.py and recipes/odqn_cartpole_sparse.py (shared body
-recipes/_ensemble_dqn.py): determinism, resume, ODQN bookkeeping, config checks."""
+recipes/_ensemble_dqn.py): determinism, resume, ODQN bookkeeping, config checks, and BDQN and
+ODQN learning on Acrobot (slow)."""
 
 import pytest
 import torch
@@ -122,6 +123,19 @@ def test_odqn_learns_to_swing_acrobot_up(tmp_path):
     -86.4, -100.0, -80.2 (median -100.0); a policy that never swings up scores -500.
     """
     metrics = odqn_acrobot.main(["--algo", "odqn", "--num-frames", "50000", "--out",
+                                 str(tmp_path), "--no-progress"])
+    late = metrics.set_index("step")["eval/return_mean"].loc[25_000:]
+    assert late.median() >= -150
+
+
+@pytest.mark.slow
+def test_bdqn_learns_to_swing_acrobot_up(tmp_path):
+    """BDQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~3 min).
+
+    Measured, one thread: from 25k to 50k -105.2, -500.0, -88.8, -99.4, -348.4, -85.0, -100.0,
+    -85.0, -95.4, -83.6, -84.4 (median -95.4); a policy that never swings up scores -500.
+    """
+    metrics = odqn_acrobot.main(["--algo", "bdqn", "--num-frames", "50000", "--out",
                                  str(tmp_path), "--no-progress"])
     late = metrics.set_index("step")["eval/return_mean"].loc[25_000:]
     assert late.median() >= -150

@@ -122,6 +122,29 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
     assert ((metrics["eval/length_mean"] >= 1) & (metrics["eval/length_mean"] <= 999)).all()
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("algo, task, seed, updates, threshold", [
+    # measured, one thread: 300.2, 325.6, 600.1, 997.4, 990.3 after 1000, ..., 5000 updates
+    # (~1.5 min); the issue's cart-pole target is 900
+    ("ddpg", "cartpole", 0, 5000, 900.0),
+    # demonstrations 0 and 9 (returns 65.3 and 87.0); the best of all ten returns 90.9
+    # measured: 98.1, 96.8, 97.0, 97.1, 96.9 (~1.5 min)
+    ("td3bc", "mountaincar", 1, 5000, 90.9),
+    # measured: -0.9, -0.2, 13.4, 53.1, 91.8, 92.1, 92.7, 93.2, 94.5, 94.2 (~3 min)
+    ("iql", "mountaincar", 1, 10000, 90.9),
+])
+def test_each_baseline_learns_from_the_fixed_data(algo, task, seed, updates, threshold,
+                                                   tmp_path):
+    """The default settings, on 3000 random cart-pole transitions or on 2 human
+    demonstrations of mountain car; final greedy return of 5 episodes. Random forces
+    balance the pole for about 330 of 1000 steps; a car that never reaches the goal scores
+    at most 0."""
+    metrics = offline_baselines.main(["--algo", algo, "--task", task, "--seed", str(seed),
+                                      "--updates", str(updates), "--out", str(tmp_path),
+                                      "--no-progress"])
+    assert metrics["eval/return_mean"].iloc[-1] >= threshold
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--updates", "30", "--eval-every", "20"], "multiple of eval_every"),
     (["--iql-expectile", "1.0"], "iql_expectile must be in (0, 1)"),
