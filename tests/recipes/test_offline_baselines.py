@@ -135,10 +135,10 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
 ])
 def test_each_baseline_learns_from_the_fixed_data(algo, task, seed, updates, threshold,
                                                    tmp_path):
-    """The default settings, on 3000 random cart-pole transitions or on 2 human
-    demonstrations of mountain car; final greedy return of 5 episodes. Random forces
-    balance the pole for about 330 of 1000 steps; a car that never reaches the goal scores
-    at most 0."""
+    """The default settings but for the number of updates, on 3000 random cart-pole
+    transitions or on 2 human demonstrations of mountain car; final greedy return of 5
+    episodes. Random forces balance the pole for about 330 of 1000 steps; a car that never
+    reaches the goal scores at most 0."""
     metrics = offline_baselines.main(["--algo", algo, "--task", task, "--seed", str(seed),
                                       "--updates", str(updates), "--out", str(tmp_path),
                                       "--no-progress"])
