@@ -52,7 +52,7 @@ def test_resume_needs_a_checkpoint(tmp_path):
         run(tmp_path, "--resume")
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=7)
 def test_default_preset_learns_to_swing_up(tmp_path):
     """The default preset (50k decisions, about 8 minutes here) swings the pole up and holds it.
 

@@ -114,7 +114,7 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
     assert not (tmp_path / "config.json").exists()
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=4)
 def test_odqn_learns_to_swing_acrobot_up(tmp_path):
     """ODQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~5 min).
 
@@ -128,7 +128,7 @@ def test_odqn_learns_to_swing_acrobot_up(tmp_path):
     assert late.median() >= -150
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=3)
 def test_bdqn_learns_to_swing_acrobot_up(tmp_path):
     """BDQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0 (~3 min).
 

@@ -15,7 +15,7 @@ def test_paper_preset_restores_table_b5():
     assert paper.action_factor == default.action_factor == 20.0
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=0.5)
 def test_nopg_d_balances_from_3000_random_transitions(tmp_path):
     """Seed 2, the default preset (3000 random transitions, cart started in +-0.5, 500
     updates): measured 990.0 with one thread or two; 975.8 on the machine of

@@ -85,7 +85,7 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(backend, tmp_path, 
     assert logged == [10, 20]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=1)
 def test_nopg_d_beats_the_demonstrations_it_learns_from(tmp_path):
     """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2); measured, one thread:
     93.2 in 71.7 steps on average, above the best of all ten demonstrations (90.9)."""

@@ -122,7 +122,7 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
     assert ((metrics["eval/length_mean"] >= 1) & (metrics["eval/length_mean"] <= 999)).all()
 
 
-@pytest.mark.slow
+@pytest.mark.slow(minutes=3)
 @pytest.mark.parametrize("algo, task, seed, updates, threshold", [
     # measured, one thread: 300.2, 325.6, 600.1, 997.4, 990.3 after 1000, ..., 5000 updates
     # (~1.5 min); the cart-pole target is 900
