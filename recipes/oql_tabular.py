@@ -340,10 +340,10 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     last = metrics.iloc[-1]
     for algo in run.config.algos:
         steps = first_max.loc[first_max.algo == algo, "step"]
-        median = steps.median() if steps.notna().any() else float("nan")
+        found = (f" (median step of those {steps.median():.0f})" if steps.notna().any()
+                 else "")
         print(f"{LABELS[algo]:>4}: greedy return {last[f'eval/{algo}/return_mean']:.3f}, "
-              f"largest reward found by {steps.notna().sum()}/{len(steps)} runs "
-              f"(median step of those {median:.0f})")
+              f"largest reward found by {steps.notna().sum()}/{len(steps)} runs{found}")
     print(f"{int(last['step'])} steps per run on {_task_title(run.config)} in "
           f"{last['time/elapsed_s']:.0f} s; outputs in {run.out}")
     return metrics

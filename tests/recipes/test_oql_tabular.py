@@ -74,10 +74,14 @@ def test_outputs_and_their_shapes(tmp_path) -> None:
 
 
 def test_a_run_shorter_than_an_episode_writes_its_outputs_without_a_training_curve(
-        tmp_path) -> None:
-    # the 50-chain's episodes last 59 steps: after 30 no behaviour episode has ended
+        tmp_path, capsys) -> None:
+    # the 50-chain's episodes last 59 steps: after 30 no behaviour episode has ended, and no
+    # run has seen the reward of s50
     metrics = run_recipe(tmp_path, "--steps", "30", "--eval-every", "30", "--seeds", "2",
                          "--algos", "ql", "oql")
+    summary = capsys.readouterr().out
+    assert "QL: greedy return" in summary and "found by 0/2 runs\n" in summary
+    assert "nan" not in summary
     assert metrics["train/ql/return_mean"].isna().all()
     assert metrics["eval/ql/return_mean"].notna().all()
     assert not (tmp_path / "training_return.png").exists()
