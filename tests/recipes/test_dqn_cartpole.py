@@ -54,7 +54,7 @@ def test_resume_needs_a_checkpoint(tmp_path):
 
 @pytest.mark.slow(minutes=7)
 def test_default_preset_learns_to_swing_up(tmp_path):
-    """The default preset (50k decisions, about 8 minutes here) swings the pole up and holds it.
+    """The default preset (50k decisions) swings the pole up and holds it.
 
     Measured, seed 0, one thread (``results/dqn_cartpole_default_seed0_metrics.csv``): at 5k,
     10k, ..., 50k decisions 247.9, 148.5, 567.5, 776.3, 836.8, 802.0, 846.9, 735.5, 737.8, 668.0;

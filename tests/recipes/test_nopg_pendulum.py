@@ -73,7 +73,7 @@ def test_nopg_d_swings_up_from_450_grid_samples(tmp_path):
 @pytest.mark.slow(minutes=2)
 def test_nopg_s_swings_up_from_450_grid_samples(tmp_path):
     """NOPG-S on the same data (Table B.3: 15 Monte-Carlo actions per state). Measured, one
-    thread: -383.7 after 1500 updates (-416.1 after 250), ~2.5 min."""
+    thread: -383.7 after 1500 updates (-416.1 after 250)."""
     metrics = nopg_pendulum.main(["--policy", "stochastic", "--seed", "0", "--out",
                                   str(tmp_path), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= -420

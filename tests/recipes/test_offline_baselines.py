@@ -125,12 +125,12 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
 @pytest.mark.slow(minutes=3)
 @pytest.mark.parametrize("algo, task, seed, updates, threshold", [
     # measured, one thread: 300.2, 325.6, 600.1, 997.4, 990.3 after 1000, ..., 5000 updates
-    # (~1.5 min); the cart-pole target is 900
+    # the cart-pole target is 900
     ("ddpg", "cartpole", 0, 5000, 900.0),
     # demonstrations 0 and 9 (returns 65.3 and 87.0); the best of all ten returns 90.9
-    # measured: 98.1, 96.8, 97.0, 97.1, 96.9 (~1.5 min)
+    # measured: 98.1, 96.8, 97.0, 97.1, 96.9
     ("td3bc", "mountaincar", 1, 5000, 90.9),
-    # measured: -0.9, -0.2, 13.4, 53.1, 91.8, 92.1, 92.7, 93.2, 94.5, 94.2 (~3 min)
+    # measured: -0.9, -0.2, 13.4, 53.1, 91.8, 92.1, 92.7, 93.2, 94.5, 94.2
     ("iql", "mountaincar", 1, 10000, 90.9),
 ])
 def test_each_baseline_learns_from_the_fixed_data(algo, task, seed, updates, threshold,

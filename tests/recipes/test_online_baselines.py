@@ -85,7 +85,7 @@ def test_mountaincar_smoke_runs_on_the_gym_task_and_is_deterministic(agent, tmp_
 
 @pytest.mark.slow(minutes=11)
 def test_td3_default_preset_balances(tmp_path):
-    """TD3, the default preset (50k environment steps, about 11-13 minutes here), seed 0.
+    """TD3, the default preset (50k environment steps), seed 0.
 
     Measured, one thread: final greedy return 997.1 (at steps 5k, 10k, ..., 50k: 141.6, 298.9,
     381.9, 515.8, 683.6, 702.9, 852.5, 989.0, 996.3, 997.1; uniformly random forces score about
@@ -97,7 +97,7 @@ def test_td3_default_preset_balances(tmp_path):
 
 @pytest.mark.slow(minutes=7)
 def test_sac_doubles_the_random_return_in_25k_steps(tmp_path):
-    """SAC, the default preset cut to its first 25k environment steps, seed 0 (~7 minutes).
+    """SAC, the default preset cut to its first 25k environment steps, seed 0.
 
     Measured, one thread: 182.2, 441.9, 705.2, 627.8, 752.8 at 5k, ..., 25k (median from 15k
     705.2); uniformly random forces score about 330. It does not balance yet: the full 50k
