@@ -96,18 +96,21 @@ def test_td3_default_preset_balances(tmp_path):
 
 
 @pytest.mark.slow(minutes=7)
-def test_sac_doubles_the_random_return_in_25k_steps(tmp_path):
+def test_sac_improves_far_beyond_random_forces_in_25k_steps(tmp_path):
     """SAC, the default preset cut to its first 25k environment steps, seed 0.
 
-    Measured, one thread: 182.2, 441.9, 705.2, 627.8, 752.8 at 5k, ..., 25k (median from 15k
-    705.2); uniformly random forces score about 330. It does not balance yet: the full 50k
-    steps take as long as the TD3 test, and `results/online_cartpole_sac_seed*_metrics.csv`
-    (2 threads) reach 988.6-999.6 there.
+    Measured, one thread: 182.2, 441.9, 705.2, 627.8, 752.8 at 5k, ..., 25k (mean of the last
+    two 690.3); uniformly random forces score about 330. The last two evaluations, not one,
+    because the curve moves with rounding: seeds 0, 1, 2 on 2 threads
+    (`results/online_cartpole_sac_seed*_metrics.csv`) give 592.9 and 994.2, 965.3 and 951.0,
+    810.3 and 967.4 at 20k and 25k (means 793.6, 958.1, 888.9). It does not balance yet: the
+    full 50k steps take as long as the TD3 test, and those files reach 988.6-999.6 there.
     """
     metrics = online_baselines.main(["--algo", "sac", "--seed", "0", "--num-frames", "25000",
                                      "--out", str(tmp_path), "--no-progress"])
-    late = metrics.set_index("step")["eval/return_mean"].dropna().loc[15_000:]
-    assert late.median() >= 600
+    late = metrics.set_index("step")["eval/return_mean"].dropna().loc[20_000:]
+    assert list(late.index) == [20_000, 25_000]
+    assert late.mean() >= 600
 
 
 def test_td3_moves_its_target_networks_with_the_delayed_actor_and_sac_after_every_update():
