@@ -114,28 +114,18 @@ def test_impossible_configs_exit_with_a_message(argv, message, tmp_path, capsys)
     assert not (tmp_path / "config.json").exists()
 
 
-@pytest.mark.slow(minutes=4)
-def test_odqn_learns_to_swing_acrobot_up(tmp_path):
-    """ODQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0.
-
-    Measured, one thread (evaluations every 2500 steps, 5 greedy episodes each): -271.6 at
-    2.5k, then from 25k to 50k -106.0, -96.6, -119.0, -88.2, -88.4, -115.2, -174.0, -273.2,
-    -86.4, -100.0, -80.2 (median -100.0); a policy that never swings up scores -500.
-    """
-    metrics = odqn_acrobot.main(["--algo", "odqn", "--num-frames", "50000", "--out",
-                                 str(tmp_path), "--no-progress"])
-    late = metrics.set_index("step")["eval/return_mean"].loc[25_000:]
-    assert late.median() >= -150
-
-
-@pytest.mark.slow(minutes=3)
-def test_bdqn_learns_to_swing_acrobot_up(tmp_path):
-    """BDQN, Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0.
-
-    Measured, one thread: from 25k to 50k -105.2, -500.0, -88.8, -99.4, -348.4, -85.0, -100.0,
-    -85.0, -95.4, -83.6, -84.4 (median -95.4); a policy that never swings up scores -500.
-    """
-    metrics = odqn_acrobot.main(["--algo", "bdqn", "--num-frames", "50000", "--out",
+@pytest.mark.parametrize("algo", [
+    # measured, one thread: -271.6 at 2.5k, then from 25k to 50k -106.0, -96.6, -119.0, -88.2,
+    # -88.4, -115.2, -174.0, -273.2, -86.4, -100.0, -80.2 (median -100.0)
+    pytest.param("odqn", marks=pytest.mark.slow(minutes=4)),
+    # from 25k to 50k -105.2, -500.0, -88.8, -99.4, -348.4, -85.0, -100.0, -85.0, -95.4, -83.6,
+    # -84.4 (median -95.4)
+    pytest.param("bdqn", marks=pytest.mark.slow(minutes=3)),
+])
+def test_ensembles_learn_to_swing_acrobot_up(algo, tmp_path):
+    """Table D.4 settings, the first 50k of the recipe's 250k steps, seed 0; evaluations every
+    2500 steps, 5 greedy episodes each. A policy that never swings up scores -500."""
+    metrics = odqn_acrobot.main(["--algo", algo, "--num-frames", "50000", "--out",
                                  str(tmp_path), "--no-progress"])
     late = metrics.set_index("step")["eval/return_mean"].loc[25_000:]
     assert late.median() >= -150

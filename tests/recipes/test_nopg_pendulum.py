@@ -62,18 +62,15 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(tmp_path, monkeypat
     assert full == resumed
 
 
-@pytest.mark.slow(minutes=0.3)
-def test_nopg_d_swings_up_from_450_grid_samples(tmp_path):
-    """Thesis 5.3.4: 450 uniform samples solve the swing-up. Measured, one thread: -381.6 after
-    1500 updates (-404.9 after 250); a pendulum left hanging scores -500 pi^2 = -4934.8."""
-    metrics = nopg_pendulum.main(["--seed", "0", "--out", str(tmp_path), "--no-progress"])
-    assert metrics["eval/return_mean"].iloc[-1] >= -420
-
-
-@pytest.mark.slow(minutes=2)
-def test_nopg_s_swings_up_from_450_grid_samples(tmp_path):
-    """NOPG-S on the same data (Table B.3: 15 Monte-Carlo actions per state). Measured, one
-    thread: -383.7 after 1500 updates (-416.1 after 250)."""
-    metrics = nopg_pendulum.main(["--policy", "stochastic", "--seed", "0", "--out",
-                                  str(tmp_path), "--no-progress"])
+@pytest.mark.parametrize("policy", [
+    # measured, one thread: -381.6 after 1500 updates (-404.9 after 250)
+    pytest.param("deterministic", marks=pytest.mark.slow(minutes=0.3)),
+    # NOPG-S, 15 Monte-Carlo actions per state (Table B.3): -383.7 (-416.1 after 250)
+    pytest.param("stochastic", marks=pytest.mark.slow(minutes=2)),
+])
+def test_nopg_swings_up_from_450_grid_samples(policy, tmp_path):
+    """Thesis 5.3.4: 450 uniform samples solve the swing-up; a pendulum left hanging scores
+    -500 pi^2 = -4934.8."""
+    metrics = nopg_pendulum.main(["--policy", policy, "--seed", "0", "--out", str(tmp_path),
+                                  "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= -420
