@@ -16,5 +16,6 @@ test:  # one worker process per core (pytest-xdist), each on one torch thread (t
 test-slow:  # the same way
 	$(PYTHON) -m pytest -q -m slow -n auto
 
-lint:
+lint:  # ruff on everything; mypy on the library (pipeline, modules, recipes: pyproject.toml)
 	$(PYTHON) -m ruff check pipeline modules recipes tests
+	$(PYTHON) -m mypy

@@ -93,12 +93,13 @@ class EnsembleQNetwork(nn.Module):
         self.exploration_head = exploration_head
         self.torso = torso
         widths = [in_features, *hidden, num_actions]
-        self.layers = nn.ModuleList(EnsembleLinear(num_heads, w_in, w_out)
-                                    for w_in, w_out in zip(widths[:-1], widths[1:], strict=True))
+        layers = [EnsembleLinear(num_heads, w_in, w_out)
+                  for w_in, w_out in zip(widths[:-1], widths[1:], strict=True)]
         if exploration_head:
             with torch.no_grad():
-                self.layers[-1].weight[0] *= exploration_init_scale
-                self.layers[-1].bias[0] = 0.0
+                layers[-1].weight[0] *= exploration_init_scale
+                layers[-1].bias[0] = 0.0
+        self.layers = nn.ModuleList(layers)
 
     def forward(self, observation: Tensor) -> Tensor:
         features = self.torso(observation) if self.torso is not None else observation

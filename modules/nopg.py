@@ -407,6 +407,8 @@ class NOPGLoss(LossModule):
         unknowns instead of n.
         """
         n, width = p_rows.shape
+        p_columns = problem.p_columns
+        assert p_columns is not None  # the sparse backend's problem
         margin = self.solver_tol * (1 - self.gamma) / 10
         drop_below = margin / width
         eps0 = torch.where(eps0 >= margin / max(int((eps0 > 0).sum()), 1), eps0, 0.0)
@@ -417,13 +419,13 @@ class NOPGLoss(LossModule):
             # structure of every candidate entry
             if problem.p_pattern is None:
                 problem.p_pattern = CSRPattern.from_entries(
-                    torch.arange(n).repeat_interleave(width), problem.p_columns.flatten(), n)
+                    torch.arange(n).repeat_interleave(width), p_columns.flatten(), n)
             q, mu, residual, iterations = self._bicgstab_pair(
                 problem.p_pattern.matrices(flat), problem.rewards, eps0, self._warm_start)
             self._warm_start = (q, mu)
             return q, mu, residual, iterations
         kept = keep.nonzero().squeeze(1)  # [e] row-major positions
-        rows, columns, entries = kept // width, problem.p_columns.flatten()[kept], flat[kept]
+        rows, columns, entries = kept // width, p_columns.flatten()[kept], flat[kept]
         active = torch.zeros(n, dtype=torch.bool)
         active[columns] = True
         active |= eps0 > 0

@@ -23,6 +23,9 @@ class TanhPolicy(torch.nn.Module):
     they travel with the weights in ``state_dict`` and copies.
     """
 
+    observation_loc: torch.Tensor | None
+    observation_scale: torch.Tensor | None
+
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, max_action: float,
                  stochastic: bool, observation_loc: torch.Tensor | None = None,
                  observation_scale: torch.Tensor | None = None) -> None:
@@ -38,8 +41,9 @@ class TanhPolicy(torch.nn.Module):
         self.register_buffer("observation_scale", scale)
 
     def forward(self, observation: torch.Tensor):
-        if self.observation_loc is not None:
-            observation = (observation - self.observation_loc) / self.observation_scale
+        loc, scale = self.observation_loc, self.observation_scale
+        if loc is not None and scale is not None:
+            observation = (observation - loc) / scale
         out = self.net(observation)  # [B, act_dim] or [B, 2 act_dim]
         mean = self.max_action * torch.tanh(out[..., : self.act_dim])
         return (mean, torch.sigmoid(out[..., self.act_dim :])) if self.stochastic else mean

@@ -74,7 +74,8 @@ def cartpole_random_agent(num_samples: int, *, seed: int,
                      task_kwargs={"random": seed + DATA_RESETS_SEED_OFFSET})
     rng = np.random.default_rng(seed)
     max_angle = math.radians(max_angle_deg)
-    observations, actions, next_observations, rewards, episodes = [], [], [], [], []
+    observations: list[np.ndarray] = []
+    actions, next_observations, rewards, episodes = [], [], [], []
     terminated, done = [], []
     episode = 0
     while len(observations) < num_samples:

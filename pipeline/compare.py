@@ -126,7 +126,7 @@ def summarise(sources: Sequence[Source], field_name: str, metric: str) -> pd.Dat
                                  f"{source.directory}): narrow the source with :KEY=VALUE or "
                                  "give the sweeps different labels")
             by_seed[seed] = value
-    order = {}
+    order: dict[str, int] = {}
     for source in sources:
         order.setdefault(source.label, len(order))
     rows = []

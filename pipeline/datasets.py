@@ -384,7 +384,7 @@ def mountaincar_human_demos(episodes: Sequence[int] | None = None) -> TensorDict
     unknown = sorted(set(episodes) - set(data[EPISODE].unique().tolist()))
     if unknown or len(set(episodes)) != len(episodes):
         raise ValueError(f"episodes must be distinct ids in 0-9, got {list(episodes)}")
-    return torch.cat([data[data[EPISODE] == episode] for episode in episodes])
+    return TensorDict.cat([data[data[EPISODE] == episode] for episode in episodes])
 
 
 def demonstration_subset(size: int, index: int) -> list[int]:

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -65,7 +66,8 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
                              "not be copied (register the network as a submodule)")
         best_copy = copy.deepcopy(best_policy.policy)
         objects = {**objects, "best_policy": best_copy}
-    counters = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0, "best_return": -math.inf}
+    counters: dict[str, Any] = {"updates": 0, "elapsed_s": 0.0, "update_s": 0.0,
+                                "best_return": -math.inf}
     if run.resume:
         counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
     logger = CSVLogger(out / METRICS_FILE, resume_step=counters["updates"] if run.resume else None)
@@ -80,10 +82,11 @@ def train_offline(update: Update, *, objects: dict, updates: int, eval_every: in
             bar.update(1)
         counters["update_s"] += time.perf_counter() - update_start
         evaluation = evaluate()
-        episodic = isinstance(evaluation, Episodes)
-        returns = evaluation.returns if episodic else evaluation  # [episodes]
-        lengths = ({"eval/length_mean": evaluation.lengths.double().mean().item()}
-                   if episodic else {})
+        if isinstance(evaluation, Episodes):
+            returns = evaluation.returns  # [episodes]
+            lengths = {"eval/length_mean": evaluation.lengths.double().mean().item()}
+        else:
+            returns, lengths = evaluation, {}
         if returns.mean().item() > counters["best_return"]:
             counters["best_return"] = returns.mean().item()
             if best_policy is not None:

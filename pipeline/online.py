@@ -15,6 +15,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -69,7 +70,7 @@ def train_online(env: EnvBase, policy: Callable[[TensorDictBase], TensorDictBase
     ``eval/return_mean`` and ``eval/return_std`` of ``evaluate()``'s returns, ``time/elapsed_s``
     and ``time/fps``; then ``objects`` (modules, optimisers, the buffer) are checkpointed.
     """
-    counters = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
+    counters: dict[str, Any] = {"frames": 0, "updates": 0, "elapsed_s": 0.0}
     if run.resume:
         counters = load_checkpoint(out / CHECKPOINT_FILE, objects)
     logger = CSVLogger(out / METRICS_FILE, resume_step=counters["frames"] if run.resume else None)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import gymnasium
 import numpy as np
@@ -33,8 +34,9 @@ class _StartAtBottom(gymnasium.Wrapper):
 
     def reset(self, *, seed=None, options=None):
         _, info = super().reset(seed=seed, options=options)
-        self.unwrapped.state = np.array(BOTTOM_STATE)
-        return self.unwrapped._get_obs(), info
+        pendulum = cast(PendulumEnv, self.unwrapped)
+        pendulum.state = np.array(BOTTOM_STATE)
+        return pendulum._get_obs(), info
 
 
 @register_env(ENV_NAME)
@@ -135,7 +137,7 @@ def pendulum_random_agent(
 
 def _pendulum() -> PendulumEnv:
     """Gymnasium's Pendulum-v1 without wrappers (no time limit, no order checks), reset once."""
-    env = gymnasium.make(PENDULUM_ID).unwrapped
+    env = cast(PendulumEnv, gymnasium.make(PENDULUM_ID).unwrapped)
     env.reset(seed=0)  # the dynamics are deterministic; reset only initialises the env
     return env
 

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import torch
 from torch import Tensor
@@ -253,14 +254,14 @@ def frozen_lake_env(
         ValueError: if ``map_name`` is not one of Gymnasium's maps.
     """
     import gymnasium  # imported here: only this factory needs it
-    from gymnasium.envs.toy_text.frozen_lake import MAPS
+    from gymnasium.envs.toy_text.frozen_lake import MAPS, FrozenLakeEnv
 
     if map_name not in MAPS:
         raise ValueError(f"map_name must be one of {sorted(MAPS)}, got {map_name!r}")
     gym_env = gymnasium.make("FrozenLake-v1", map_name=map_name, is_slippery=slippery)
     try:
-        lake = gym_env.unwrapped
-        tables = _tables_from_toy_text(lake.P, lake.observation_space.n, lake.action_space.n)
+        lake = cast(FrozenLakeEnv, gym_env.unwrapped)
+        tables = _tables_from_toy_text(lake.P, len(lake.P), len(lake.P[0]))  # p[s][a]
         initial = torch.as_tensor(lake.initial_state_distrib, dtype=torch.float64)
     finally:
         gym_env.close()

@@ -8,7 +8,10 @@ norm, steps each optimiser on its own schedule and calls a hook (a target-networ
 
 from __future__ import annotations
 
+import functools
+import operator
 from collections.abc import Callable, Sequence
+from typing import cast
 
 import torch
 from tensordict import TensorDictBase
@@ -26,7 +29,7 @@ def loss_total(result: TensorDictBase) -> torch.Tensor:
     terms = [value for key, value in result.items() if key == "loss" or key.startswith("loss_")]
     if not terms:
         raise KeyError(f"the loss output has no 'loss' or 'loss_*' entry: {sorted(result.keys())}")
-    return sum(terms)
+    return functools.reduce(operator.add, cast(list[torch.Tensor], terms))
 
 
 def gradient_step(loss: Callable[[TensorDictBase], TensorDictBase],

@@ -7,13 +7,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Protocol
 
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from modules.nopg import NOPGLoss
-from pipeline.config import RecipeConfig, Run, require
+from pipeline.config import Run, require
+from pipeline.evaluation import Episodes
 from pipeline.offline import train_offline
 from pipeline.updates import gradient_step
 
@@ -21,7 +23,26 @@ from pipeline.updates import gradient_step
 COUNT_FIELDS = ("updates", "hidden", "num_neighbours", "policy_samples", "eval_every")
 
 
-def check_nopg_fields(config: RecipeConfig, *, counts: tuple[str, ...] = (),
+class NOPGFields(Protocol):
+    """The fields of a NOPG recipe's config that the functions here read."""
+
+    @property
+    def policy(self) -> str: ...
+    @property
+    def gamma(self) -> float: ...
+    @property
+    def lr(self) -> float: ...
+    @property
+    def updates(self) -> int: ...
+    @property
+    def eval_every(self) -> int: ...
+    @property
+    def state_factor(self) -> tuple[float, ...]: ...
+    @property
+    def action_factor(self) -> float: ...
+
+
+def check_nopg_fields(config: NOPGFields, *, counts: tuple[str, ...] = (),
                       state_dims: int | None = None) -> None:
     """Refuse impossible values of the common fields: ``gamma`` outside (0, 1), a count (the
     common ones and ``counts``) below 1, ``updates`` not a multiple of ``eval_every``, ``lr``
@@ -39,14 +60,14 @@ def check_nopg_fields(config: RecipeConfig, *, counts: tuple[str, ...] = (),
                 f"state_factor needs {state_dims} positive factors, got {config.state_factor}")
 
 
-def policy_label(config: RecipeConfig) -> str:
+def policy_label(config: NOPGFields) -> str:
     """``NOPG-D`` for the deterministic policy, ``NOPG-S`` for the stochastic one."""
     return "NOPG-D" if config.policy == "deterministic" else "NOPG-S"
 
 
-def optimise_policy(config: RecipeConfig, loss: NOPGLoss, actor: TensorDictModule,
-                    data: TensorDict, *, evaluate: Callable[[], object], out: Path, run: Run,
-                    desc: str) -> None:
+def optimise_policy(config: NOPGFields, loss: NOPGLoss, actor: TensorDictModule,
+                    data: TensorDict, *, evaluate: Callable[[], torch.Tensor | Episodes],
+                    out: Path, run: Run, desc: str) -> None:
     """Adam on ``loss`` over the fixed ``data`` for ``config.updates`` steps; ``evaluate``,
     the metrics row and the checkpoint (loss and optimiser) every ``config.eval_every``."""
     optimizer = torch.optim.Adam(actor.parameters(), lr=config.lr)

@@ -232,6 +232,7 @@ def dataset_path(out: Path, config: BenchNOPGConfig, n: int) -> Path:
             data = cartpole_random_agent(n, seed=config.seed)
         elif source == "grid":
             side = _grid_side(n)
+            assert side is not None  # dataset_source chose the grid for this n
             data = pendulum_uniform_grid(side, side)
         else:
             data = pendulum_random_agent(n, seed=config.seed)
@@ -265,7 +266,7 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     Meant to run in a fresh process (so that ``ru_maxrss`` is this setting's alone); the test
     calls it in-process.
     """
-    from tensordict.nn import TensorDictModule
+    from tensordict import TensorDictBase
 
     import modules.nopg as nopg
     from modules.policies import nopg_actor
@@ -298,7 +299,7 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     prepare_cpu_s = time.process_time() - cpu_start
     rss_prepare = peak_rss_mib()
 
-    def update() -> tuple[float, float, float, TensorDictModule]:
+    def update() -> tuple[float, float, float, TensorDictBase]:
         c0, t0 = time.process_time(), time.perf_counter()
         out = loss(data)
         t1 = time.perf_counter()
@@ -311,8 +312,8 @@ def run_worker(spec: dict[str, Any]) -> dict[str, Any]:
     for _ in range(spec["warmup"]):
         update()
     before = torch.cat([p.detach().flatten().clone() for p in actor.parameters()])
-    forward_s, backward_s, cpu_s, iters_q, iters_mu, residuals, returns = ([] for _ in
-                                                                            range(7))
+    forward_s: list[float] = []
+    backward_s, cpu_s, iters_q, iters_mu, residuals, returns = ([] for _ in range(6))
     while len(forward_s) < spec["repeats"]:
         fwd, bwd, cpu, out = update()
         forward_s.append(fwd)
@@ -526,7 +527,7 @@ def bench(config: BenchNOPGConfig, run: Run) -> pd.DataFrame:
     """Run every setting not done yet; write the outputs; return the bench table."""
     out = prepare_run_dir(run, RECIPE)
     settings = settings_of(config)
-    counters = {"done": 0, "elapsed_s": 0.0}
+    counters: dict[str, Any] = {"done": 0, "elapsed_s": 0.0}
     rows: list[dict[str, Any]] = []
     if run.resume:
         counters = load_checkpoint(out / CHECKPOINT_FILE, {})

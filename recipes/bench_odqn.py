@@ -107,7 +107,8 @@ def build_loss(algo: str, config: BenchODQNConfig) -> tuple[LossModule, int]:
     return BDQNLoss(value, gamma=0.99), config.num_heads
 
 
-def prepare_update(algo: str, config: BenchODQNConfig) -> tuple[Callable[[], None], int]:
+def prepare_update(algo: str, config: BenchODQNConfig
+                   ) -> tuple[Callable[[], dict[str, float]], int]:
     """One full update of ``algo`` as a closure (on its own buffer and optimiser) and the
     loss's number of parameters."""
     seed_everything(config.seed)

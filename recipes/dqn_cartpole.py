@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import pandas as pd
 import torch
@@ -109,7 +110,7 @@ def train(config: DQNCartpoleConfig, run: Run) -> pd.DataFrame:
     eval_env = make_env(config.env, discrete_actions=config.num_actions,
                         frame_skip=config.frame_skip)
     loss, policy = build_agent(config, env)
-    explore = policy[-1]
+    explore = cast(EGreedyModule, policy[-1])
     target_updater = HardUpdate(loss, value_network_update_interval=1)
     optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size),

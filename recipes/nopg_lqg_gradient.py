@@ -65,13 +65,14 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal
 
@@ -221,7 +222,7 @@ def pilot_bandwidths(config: NOPGLQGGradientConfig) -> Bandwidths:
     With ``next_state_samples = 1`` the next-state kernel is never evaluated (its mean is
     used), so its cross-validation is skipped and the state bandwidths stand in for it.
     """
-    spaces = {"state": "observation", "action": "action"}
+    spaces: dict[str, NestedKey] = {"state": "observation", "action": "action"}
     if config.next_state_samples > 1:
         spaces["next_state"] = ("next", "observation")
     chosen: dict[str, list[torch.Tensor]] = {space: [] for space in spaces}
@@ -278,7 +279,9 @@ def nopg_gradient(config: NOPGLQGGradientConfig, data: TensorDict, bandwidths: B
                     gaussian_closed_form=stochastic and config.nopg_s_closed_form, seed=seed)
     torch.manual_seed(seed)  # the Monte-Carlo actions of NOPG-S
     loss(data)["loss_objective"].backward()
-    return -net.theta.grad.detach().clone()
+    grad = net.theta.grad
+    assert grad is not None  # the objective depends on theta
+    return -grad.detach().clone()
 
 
 def gaussian_policy_terms(data: TensorDict, theta: torch.Tensor, theta_behaviour: torch.Tensor,
@@ -360,7 +363,7 @@ def run_analysis(config: NOPGLQGGradientConfig, run: Run) -> pd.DataFrame:
     out = prepare_run_dir(run, RECIPE)
     seed_everything(config.seed)
     points = settings(config)
-    counters = {"settings_done": 0, "elapsed_s": 0.0, "gradients": []}
+    counters: dict[str, Any] = {"settings_done": 0, "elapsed_s": 0.0, "gradients": []}
     if run.resume:
         counters = load_checkpoint(out / CHECKPOINT_FILE, {})
     else:

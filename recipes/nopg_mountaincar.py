@@ -34,12 +34,13 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import gymnasium
 import numpy as np
 import pandas as pd
 import torch
+from gymnasium.envs.classic_control.continuous_mountain_car import Continuous_MountainCarEnv
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
@@ -186,7 +187,7 @@ def greedy_trajectory(policy: TensorDictModule, initial: np.ndarray) -> np.ndarr
     time limit (Gymnasium's environment, its state set directly)."""
     env = gymnasium.make(GYM_ID)
     env.reset(seed=0)
-    env.unwrapped.state = np.asarray(initial, dtype=np.float64)
+    cast(Continuous_MountainCarEnv, env.unwrapped).state = np.asarray(initial, dtype=np.float64)
     states = [np.asarray(initial)]
     with torch.no_grad():
         for _ in range(EPISODE_STEPS):
@@ -204,8 +205,8 @@ def _plot_phase_space(data: TensorDict, policy: TensorDictModule, path, label: s
     from matplotlib.figure import Figure
 
     first = data["episode"] == data["episode"][0]
-    demo = torch.cat([data["observation"][first], data["next", "observation"][first][-1:]])
-    demo = demo.numpy()
+    demo = torch.cat([data["observation"][first],
+                      data["next", "observation"][first][-1:]]).numpy()  # [T + 1, 2]
     learned = greedy_trajectory(policy, demo[0])
     returns = demonstration_returns(data)
     fig = Figure(figsize=(6.5, 4.5), layout="constrained")

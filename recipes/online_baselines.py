@@ -46,9 +46,9 @@ well under a minute.
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, cast
 
 import pandas as pd
 import torch
@@ -160,7 +160,7 @@ class Agent:
     loss: LossModule
     policy: TensorDictModuleBase
     greedy: TensorDictModuleBase
-    optimizers: dict[str, torch.optim.Optimizer]
+    optimizers: Mapping[str, torch.optim.Optimizer]
     update: Update  # (sample [batch_size], update number from 1) -> the losses' values
     target_every: int  # the target networks move on the updates whose number it divides
 
@@ -240,7 +240,8 @@ def _build_sac(config: OnlineBaselinesConfig, env: EnvBase, critic: ValueOperato
 
 
 def _adam(params: TensorDictBase, config: OnlineBaselinesConfig) -> torch.optim.Adam:
-    return torch.optim.Adam(params.values(True, True), lr=config.lr)
+    leaves = cast(Iterable[torch.Tensor], params.values(True, True))  # every leaf a tensor
+    return torch.optim.Adam(leaves, lr=config.lr)
 
 
 def _step(optimizer: torch.optim.Optimizer, loss_value: torch.Tensor) -> None:

@@ -49,7 +49,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -142,8 +142,8 @@ def make_agent(algo: str, config: OQLTabularConfig, env: FiniteMDPEnv,
                seed: int) -> TabularAgent:
     """The agent ``algo`` with ``config.seeds`` runs, Table D.1 settings."""
     sizes = (env.num_states, env.num_actions)
-    common = dict(runs=config.seeds, seed=seed, lr=config.lr, gamma=config.gamma,
-                  epsilon=config.epsilon)
+    common: dict[str, Any] = dict(runs=config.seeds, seed=seed, lr=config.lr,
+                                  gamma=config.gamma, epsilon=config.epsilon)
     if algo == "ql":
         return q_learning(*sizes, **common)
     if algo == "oiql":
