@@ -22,8 +22,8 @@ A figure can be redrawn from what earlier runs left in ``results/`` when their r
 gone: ``--table OUT.csv`` takes the rows of an earlier summary as they are, and a curve whose
 ``DIR`` ends in ``.csv`` is a glob of metrics files, one per seed (no config filter)::
 
-    python -m pipeline.compare --field dataset_size --table results/cartpole_sizes.csv \
-        --curve "TD3 (online)=results/online_cartpole_td3_seed*_metrics.csv" \
+    python -m pipeline.compare --field dataset_size --table results/cartpole_sizes.csv \\
+        --curve "TD3 (online)=results/online_cartpole_td3_seed*_metrics.csv" \\
         --out results/cartpole_sizes
 """
 

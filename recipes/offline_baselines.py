@@ -1,4 +1,4 @@
-"""Offline actor-critic baselines on NOPG's datasets: DDPG, TD3+BC and IQL (TorchRL's losses).
+"""Offline baselines on NOPG's datasets: DDPG, TD3+BC, IQL and behaviour cloning (TorchRL's losses).
 
 The baselines a practitioner tries first against NOPG (thesis 5.3.4), trained on exactly the
 data ``recipes.nopg_cartpole`` and ``recipes.nopg_mountaincar`` train on for the same seed
@@ -25,6 +25,9 @@ with the environment:
   bootstrapped from it, and advantage-weighted regression of the actor on the data. Left
   out from the paper's locomotion settings: its reward normalisation and the cosine schedule
   of the actor's learning rate.
+- ``bc``: ``BCLoss``, behaviour cloning: the policy regresses the data's actions (squared
+  error), with no critic and no reward. TD3+BC without its Q term; on mountain car, how well
+  imitating the demonstrators alone scores (``eval/length_mean`` shows how fast it is).
 
 Every critic regresses with ``critic_loss`` (default the papers' squared error; TorchRL's
 TD3+BC and IQL losses default to Huber). The policy is NOPG's (``modules/policies.py``: one
@@ -49,6 +52,7 @@ mean episode length), the last update's losses every ``eval_every`` updates;
 from __future__ import annotations
 
 import sys
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -59,7 +63,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ObservationNorm
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
+from torchrl.objectives import BCLoss, DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 
 from modules.policies import nopg_actor
 from pipeline.cartpole import DATA_CART_RANGE, cartpole_random_agent
@@ -79,15 +83,16 @@ RECIPE = "recipes.offline_baselines"
 HELDOUT_SEED_OFFSET = 7_000_003  # the best policy's own episodes, apart from every other seed
 NORMALISATION_EPS = 1e-3  # TD3+BC's addition to the standard deviation
 OBSERVATION_DIMS = {"cartpole": 5, "mountaincar": 2}
-LABELS = {"ddpg": "offline DDPG", "td3bc": "TD3+BC", "iql": "IQL"}
+LABELS = {"ddpg": "offline DDPG", "td3bc": "TD3+BC", "iql": "IQL", "bc": "BC"}
 LOG_KEYS = {"ddpg": ("loss_actor", "loss_value", "pred_value_max"),
             "td3bc": ("loss_actor", "loss_qvalue", "bc_loss"),
-            "iql": ("loss_actor", "loss_qvalue", "loss_value", "entropy")}
+            "iql": ("loss_actor", "loss_qvalue", "loss_value", "entropy"),
+            "bc": ("loss_bc",)}
 
 
 @dataclass(frozen=True)
 class OfflineBaselinesConfig(RecipeConfig):
-    algo: Literal["ddpg", "td3bc", "iql"] = param("td3bc", "Offline learner.")
+    algo: Literal["ddpg", "td3bc", "iql", "bc"] = param("td3bc", "Offline learner.")
     task: Literal["cartpole", "mountaincar"] = param("cartpole", "Dataset and evaluation task.")
     dataset_size: int = param(3000, "Cart-pole: random-agent transitions.")
     max_angle_deg: float = param(3.0, "Cart-pole: episodes of the data are cut past this "
@@ -196,6 +201,10 @@ def build_loss(config: OfflineBaselinesConfig) -> tuple[LossModule, torch.nn.Mod
     obs_dim = OBSERVATION_DIMS[config.task]
     actor, greedy = nopg_actor(obs_dim, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.algo == "iql")
+    if config.algo == "bc":
+        with warnings.catch_warnings():  # TorchRL 0.15's BCLoss declares no target parameters
+            warnings.filterwarnings("ignore", "The name target_actor_network_params")
+            return BCLoss(actor, loss_function="l2"), greedy
     q_value = critic(config, ["observation", "action"], obs_dim + 1)
     if config.algo == "ddpg":
         loss = DDPGLoss(actor, q_value, delay_actor=True, delay_value=True,
@@ -245,12 +254,16 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
     actor_ids = {id(p) for p in actor_params}
     critic_params = [p for p in loss.parameters() if id(p) not in actor_ids]
     actor_optimizer = torch.optim.Adam(actor_params, lr=config.actor_lr)
-    critic_optimizer = torch.optim.Adam(critic_params, lr=config.critic_lr)
-    target_updater = SoftUpdate(loss, tau=config.tau)
-    update = gradient_step(loss, buffer.sample,
-                           [(critic_optimizer, 1), (actor_optimizer, actor_interval(config))],
-                           log_keys=LOG_KEYS[config.algo], after_step=target_updater.step,
-                           after_step_every=target_interval(config))
+    objects: dict[str, object] = {"loss": loss, "actor_optimizer": actor_optimizer}
+    optimizers = [(actor_optimizer, actor_interval(config))]
+    after_step = None
+    if critic_params:  # every learner but BC
+        critic_optimizer = torch.optim.Adam(critic_params, lr=config.critic_lr)
+        objects["critic_optimizer"] = critic_optimizer
+        optimizers.insert(0, (critic_optimizer, 1))
+        after_step = SoftUpdate(loss, tau=config.tau).step
+    update = gradient_step(loss, buffer.sample, optimizers, log_keys=LOG_KEYS[config.algo],
+                           after_step=after_step, after_step_every=target_interval(config))
     env_name, max_steps = TASK_ENVS[config.task]
     eval_env = evaluation_env(env_name, norm)
 
@@ -258,9 +271,7 @@ def train(config: OfflineBaselinesConfig, run: Run) -> pd.DataFrame:
         return evaluate_episodes(eval_env, policy, episodes=episodes, max_steps=max_steps,
                                  seed=seed)
 
-    train_offline(update, objects={"loss": loss, "actor_optimizer": actor_optimizer,
-                                   "critic_optimizer": critic_optimizer},
-                  updates=config.updates, eval_every=config.eval_every,
+    train_offline(update, objects=objects, updates=config.updates, eval_every=config.eval_every,
                   evaluate=lambda: evaluate(greedy, config.eval_episodes, config.seed),
                   out=out, run=run, desc=f"{config.algo}_{config.task}",
                   best_policy=BestPolicy(greedy, lambda best: evaluate(

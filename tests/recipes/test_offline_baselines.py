@@ -37,7 +37,7 @@ def test_baselines_train_on_the_nopg_recipes_data():
     assert (mountaincar == mountaincar_human_demos(demonstration_subset(2, 4))).all()
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
+@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql", "bc"])
 def test_the_policy_is_nopgs_and_acts_in_bounds(algo):
     loss, greedy = build_loss(OfflineBaselinesConfig(algo=algo))
     widths = [p.shape for p in loss.actor_network_params.values(True, True)]
@@ -46,6 +46,19 @@ def test_the_policy_is_nopgs_and_acts_in_bounds(algo):
                       torch.Size([outputs])]
     states = cartpole_random_agent(200, seed=0).select("observation")
     assert greedy(states)["action"].shape == (200, 1)
+
+
+def test_bc_regresses_the_data_actions_with_no_critic():
+    config = OfflineBaselinesConfig(algo="bc", task="mountaincar", seed=1)
+    loss, greedy = build_loss(config)
+    actor_params = list(loss.actor_network_params.values(True, True))
+    assert len(list(loss.parameters())) == len(actor_params) == 4  # the policy's alone
+    data = load_data(config)
+    with torch.no_grad():
+        predicted = greedy(data.select("observation").clone())["action"]  # [n, 1]
+        expected = ((predicted - data["action"]) ** 2).mean()
+        assert torch.allclose(loss(data)["loss_bc"], expected, rtol=1e-6)
+    assert actor_interval(OfflineBaselinesConfig(algo="bc")) == 1
 
 
 @pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
@@ -93,14 +106,14 @@ def test_targets_move_with_the_actor_unless_target_every_says_otherwise(tmp_path
     assert (delayed["train/loss_qvalue"] != every["train/loss_qvalue"]).all()
 
 
-@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql"])
+@pytest.mark.parametrize("algo", ["ddpg", "td3bc", "iql", "bc"])
 def test_same_seed_gives_the_same_metrics(algo, tmp_path):
     argv = [*SMOKE, "--algo", algo, "--seed", "1"]
     first = offline_baselines.main([*argv, "--out", str(tmp_path / "a")])
     second = offline_baselines.main([*argv, "--out", str(tmp_path / "b")])
     assert_same_metrics(first, second)
     assert {"eval/return_mean", "eval/return_best", "eval/length_mean",
-            "train/loss_actor"} <= set(first.columns)
+            "train/loss_bc" if algo == "bc" else "train/loss_actor"} <= set(first.columns)
     assert list(first["eval/return_best"]) == list(first["eval/return_mean"].cummax())
     assert first["eval/best_heldout_return_mean"].notna().tolist() == [False, True]
 
@@ -132,6 +145,9 @@ def test_mountaincar_task_runs_on_the_demonstrations(tmp_path):
     ("td3bc", "mountaincar", 1, 5000, 90.9),
     # measured: -0.9, -0.2, 13.4, 53.1, 91.8, 92.1, 92.7, 93.2, 94.5, 94.2
     ("iql", "mountaincar", 1, 10000, 90.9),
+    # demonstrations 4 and 8 (returns 87.0 and 81.2); measured: -1.1, 57.8, 96.9, 97.1, in
+    # 999, 896, 706, 619 steps: slower than both demonstrations (301 and 421 steps)
+    ("bc", "mountaincar", 3, 4000, 90.9),
 ])
 def test_each_baseline_learns_from_the_fixed_data(algo, task, seed, updates, threshold,
                                                    tmp_path):
