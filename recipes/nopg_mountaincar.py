@@ -17,7 +17,11 @@ step a reward of -1 instead, which ``--training-reward time`` does (no better on
 tried: ``results/nopg_mountaincar_2demos_probes.csv``). The policy reads raw observations, as
 in the thesis; ``--normalize-policy-input true`` standardises them (velocity's scale is about
 1/14 of position's), which raises NOPG's estimate on all 10 pairs of 2 demonstrations and
-lowers the return on 6 (same file).
+lowers the return on 6 (same file). ``--clone-steps N`` starts NOPG from the policy cloned
+from the demonstrations (N full-batch Adam steps on the squared error to their actions) instead
+of a random one; the thesis starts from a random policy. Over the 10 pairs of 2 demonstrations,
+300 steps give a median of 89.97 in 106.2 steps, and with ``--training-reward time`` 89.85 in
+107.2 steps, every pair faster than the fastest demonstration (same file).
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` and ``eval/length_mean`` every ``eval_every``
 updates, NOPG's own ``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``:
@@ -87,6 +91,10 @@ class NOPGMountainCarConfig(RecipeConfig):
     action_factor: float = param(50.0, "Factor of the cross-validated action bandwidth "
                                        "(Table B.6).")
     initial_states: int = param(15, "States of the reset distribution forming mu_0.")
+    clone_steps: int = param(0, "Full-batch Adam steps (at lr) of behaviour cloning on the "
+                                "demonstrations before NOPG: the policy's (mean) action "
+                                "regresses theirs; 0 starts from the random policy, as the "
+                                "thesis does.")
     backend: Literal["dense", "sparse"] = param("dense", "NOPG backend.")
     num_neighbours: int = param(50, "Neighbours per query of the sparse backend.")
     policy_samples: int = param(15, "Monte-Carlo actions per state for NOPG-S (Table B.6).")
@@ -98,6 +106,7 @@ class NOPGMountainCarConfig(RecipeConfig):
                 f"demonstrations must be in 1-{HUMAN_DEMOS_EPISODES}, got "
                 f"{self.demonstrations}")
         check_nopg_fields(self, counts=("initial_states", "eval_episodes"), state_dims=2)
+        require(self.clone_steps >= 0, f"clone_steps must be >= 0, got {self.clone_steps}")
 
 
 PRESETS: dict[str, dict] = {
@@ -142,6 +151,23 @@ def seed_demonstrations(config: NOPGMountainCarConfig) -> TensorDict:
     return mountaincar_human_demos(demonstration_subset(config.demonstrations, config.seed))
 
 
+def clone_demonstrations(policy: TensorDictModule, demos: TensorDict, *, steps: int,
+                         lr: float) -> float:
+    """``steps`` full-batch Adam steps on ``mean((policy(s) - a)^2)`` over the demonstrations'
+    (s, a): behaviour cloning of ``policy`` (for NOPG-S, of its mean action).
+    Returns the last step's loss (nan for 0 steps)."""
+    optimizer = torch.optim.Adam(policy.parameters(), lr=lr)
+    observation = demos.select("observation")  # [n, 2]
+    squared_error = torch.tensor(float("nan"))
+    for _ in range(steps):
+        optimizer.zero_grad()
+        predicted = policy(observation.clone())["action"]  # [n, 1]
+        squared_error = ((predicted - demos["action"]) ** 2).mean()
+        squared_error.backward()
+        optimizer.step()
+    return squared_error.item()
+
+
 def make_loss(config: NOPGMountainCarConfig, actor: TensorDictModule) -> NOPGLoss:
     """NOPG's objective for ``actor`` under ``config`` (bandwidths, mu_0, backend)."""
     return NOPGLoss(actor, gamma=config.gamma,
@@ -165,6 +191,7 @@ def train(config: NOPGMountainCarConfig,
     actor, greedy = nopg_actor(2, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.policy == "stochastic",
                                observation_loc=loc, observation_scale=scale)
+    clone_demonstrations(greedy, demos, steps=config.clone_steps, lr=config.lr)
     loss = make_loss(config, actor)
     eval_env = make_env(ENV_NAME)
     optimise_policy(config, loss, actor, data,

@@ -1,11 +1,15 @@
+import math
+
 import pytest
 import torch
 
+from modules.policies import nopg_actor
 from pipeline import offline
 from pipeline.config import parse_cli
 from pipeline.datasets import mountaincar_human_demos
 from recipes import nopg_mountaincar
 from recipes.nopg_mountaincar import (
+    clone_demonstrations,
     demonstration_lengths,
     demonstration_returns,
     reset_states,
@@ -72,6 +76,46 @@ def test_the_policy_input_is_standardised_by_the_demonstrations_only_when_asked(
     observation = nopg_mountaincar.seed_demonstrations(run.config)["observation"]
     torch.testing.assert_close(standardised.module.observation_loc, observation.mean(0))
     torch.testing.assert_close(standardised.module.observation_scale, observation.std(0))
+
+
+def test_cloning_fits_the_demonstrations_actions_better_than_any_constant_action():
+    demos = mountaincar_human_demos([0, 9])
+    torch.manual_seed(0)
+    policy = nopg_actor(2, 1, hidden=50, max_action=1.0, stochastic=False)[0]
+    before = [p.detach().clone() for p in policy.parameters()]
+    assert math.isnan(clone_demonstrations(policy, demos, steps=0, lr=1e-2))
+    assert all(torch.equal(a, b) for a, b in zip(before, policy.parameters(), strict=True))
+    squared_error = clone_demonstrations(policy, demos, steps=300, lr=1e-2)
+    with torch.no_grad():
+        predicted = policy(demos.select("observation").clone())["action"]  # [n, 1]
+        assert squared_error == pytest.approx(((predicted - demos["action"]) ** 2).mean().item(),
+                                              rel=0.05)  # one Adam step apart
+    # the best constant action, the mean, leaves the actions' variance (0.595; measured 0.490:
+    # the demonstrators switch between -1, 0 and 1 in nearby states)
+    assert squared_error < 0.9 * demos["action"].var(unbiased=False).item()
+
+
+def test_clone_steps_start_nopg_from_the_cloned_policy(tmp_path):
+    argv = [*SMOKE, "--seed", "1", "--updates", "10", "--eval-every", "10"]
+    config = nopg_mountaincar.NOPGMountainCarConfig
+    run = parse_cli(config, nopg_mountaincar.PRESETS, [*argv, "--out", str(tmp_path / "a")])
+    _, random_start = nopg_mountaincar.train(run.config, run)
+    run = parse_cli(config, nopg_mountaincar.PRESETS,
+                    [*argv, "--clone-steps", "50", "--out", str(tmp_path / "b")])
+    _, cloned_start = nopg_mountaincar.train(run.config, run)
+    demos = nopg_mountaincar.seed_demonstrations(run.config)
+    with torch.no_grad():
+        errors = [((policy(demos.select("observation").clone())["action"] - demos["action"])
+                   ** 2).mean().item() for policy in (random_start, cloned_start)]
+    assert errors[1] < errors[0]
+
+
+def test_negative_clone_steps_are_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        nopg_mountaincar.main([*SMOKE, "--clone-steps", "-1", "--out", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    assert "clone_steps must be >= 0, got -1" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
 
 
 @pytest.mark.parametrize("backend", ["dense", "sparse"])
