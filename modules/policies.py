@@ -9,10 +9,13 @@ standard deviation, for observations of very different scales).
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 from tensordict.nn import TensorDictModule
 from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal
+from torchrl.objectives import BCLoss
 
 
 class TanhPolicy(torch.nn.Module):
@@ -97,3 +100,11 @@ class MeanAction(torch.nn.Module):
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
         return self.policy(observation)[0]
+
+
+def behaviour_cloning_loss(policy: TensorDictModule) -> BCLoss:
+    """TorchRL's ``BCLoss`` of a deterministic ``policy`` writing ``action``:
+    ``loss_bc = mean((policy(s) - a)^2)`` over a batch of (s, a)."""
+    with warnings.catch_warnings():  # TorchRL 0.15's BCLoss declares no target parameters
+        warnings.filterwarnings("ignore", "The name target_actor_network_params")
+        return BCLoss(policy, loss_function="l2")

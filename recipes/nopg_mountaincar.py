@@ -49,7 +49,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from modules.nopg import NOPGLoss
-from modules.policies import nopg_actor
+from modules.policies import behaviour_cloning_loss, nopg_actor
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
 from pipeline.datasets import (
@@ -156,13 +156,12 @@ def clone_demonstrations(policy: TensorDictModule, demos: TensorDict, *, steps: 
     """``steps`` full-batch Adam steps on ``mean((policy(s) - a)^2)`` over the demonstrations'
     (s, a): behaviour cloning of ``policy`` (for NOPG-S, of its mean action).
     Returns the last step's loss (nan for 0 steps)."""
+    loss = behaviour_cloning_loss(policy)
     optimizer = torch.optim.Adam(policy.parameters(), lr=lr)
-    observation = demos.select("observation")  # [n, 2]
     squared_error = torch.tensor(float("nan"))
     for _ in range(steps):
         optimizer.zero_grad()
-        predicted = policy(observation.clone())["action"]  # [n, 1]
-        squared_error = ((predicted - demos["action"]) ** 2).mean()
+        squared_error = loss(demos)["loss_bc"]
         squared_error.backward()
         optimizer.step()
     return squared_error.item()

@@ -52,7 +52,6 @@ mean episode length), the last update's losses every ``eval_every`` updates;
 from __future__ import annotations
 
 import sys
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -63,9 +62,9 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, ObservationNorm
 from torchrl.modules import MLP, ValueOperator
-from torchrl.objectives import BCLoss, DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
+from torchrl.objectives import DDPGLoss, IQLLoss, LossModule, SoftUpdate, TD3BCLoss
 
-from modules.policies import nopg_actor
+from modules.policies import behaviour_cloning_loss, nopg_actor
 from pipeline.cartpole import DATA_CART_RANGE, cartpole_random_agent
 from pipeline.checkpoint import seed_everything
 from pipeline.config import RecipeConfig, Run, param, parse_cli, require
@@ -202,9 +201,7 @@ def build_loss(config: OfflineBaselinesConfig) -> tuple[LossModule, torch.nn.Mod
     actor, greedy = nopg_actor(obs_dim, 1, hidden=config.hidden, max_action=1.0,
                                stochastic=config.algo == "iql")
     if config.algo == "bc":
-        with warnings.catch_warnings():  # TorchRL 0.15's BCLoss declares no target parameters
-            warnings.filterwarnings("ignore", "The name target_actor_network_params")
-            return BCLoss(actor, loss_function="l2"), greedy
+        return behaviour_cloning_loss(actor), greedy
     q_value = critic(config, ["observation", "action"], obs_dim + 1)
     if config.algo == "ddpg":
         loss = DDPGLoss(actor, q_value, delay_actor=True, delay_value=True,
