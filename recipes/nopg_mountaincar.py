@@ -21,7 +21,9 @@ lowers the return on 6 (same file). ``--clone-steps N`` starts NOPG from the pol
 from the demonstrations (N full-batch Adam steps on the squared error to their actions) instead
 of a random one; the thesis starts from a random policy. Over the 10 pairs of 2 demonstrations,
 300 steps give a median of 89.97 in 106.2 steps, and with ``--training-reward time`` 89.85 in
-107.2 steps, every pair faster than the fastest demonstration (same file).
+107.2 steps, every pair faster than the fastest demonstration (same file); over all 45 pairs
+that variant gives 89.05 in 114.4 steps with 3 pairs that never arrive, the default 87.74 in
+131.25 steps with 11 (``results/nopg_mountaincar_2demos_all_pairs.csv``).
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` and ``eval/length_mean`` every ``eval_every``
 updates, NOPG's own ``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``:
