@@ -78,6 +78,13 @@ def test_the_policy_input_is_standardised_by_the_demonstrations_only_when_asked(
     torch.testing.assert_close(standardised.module.observation_scale, observation.std(0))
 
 
+def _squared_error(policy, demos) -> float:
+    """Mean squared error of ``policy``'s actions to the demonstrations' actions."""
+    with torch.no_grad():
+        predicted = policy(demos.select("observation").clone())["action"]  # [n, 1]
+    return ((predicted - demos["action"]) ** 2).mean().item()
+
+
 def test_cloning_fits_the_demonstrations_actions_better_than_any_constant_action():
     demos = mountaincar_human_demos([0, 9])
     torch.manual_seed(0)
@@ -86,10 +93,8 @@ def test_cloning_fits_the_demonstrations_actions_better_than_any_constant_action
     assert math.isnan(clone_demonstrations(policy, demos, steps=0, lr=1e-2))
     assert all(torch.equal(a, b) for a, b in zip(before, policy.parameters(), strict=True))
     squared_error = clone_demonstrations(policy, demos, steps=300, lr=1e-2)
-    with torch.no_grad():
-        predicted = policy(demos.select("observation").clone())["action"]  # [n, 1]
-        assert squared_error == pytest.approx(((predicted - demos["action"]) ** 2).mean().item(),
-                                              rel=0.05)  # one Adam step apart
+    assert squared_error == pytest.approx(_squared_error(policy, demos),
+                                          rel=0.05)  # one Adam step apart
     # the best constant action, the mean, leaves the actions' variance (0.595; measured 0.490:
     # the demonstrators switch between -1, 0 and 1 in nearby states)
     assert squared_error < 0.9 * demos["action"].var(unbiased=False).item()
@@ -104,10 +109,7 @@ def test_clone_steps_start_nopg_from_the_cloned_policy(tmp_path):
                     [*argv, "--clone-steps", "50", "--out", str(tmp_path / "b")])
     _, cloned_start = nopg_mountaincar.train(run.config, run)
     demos = nopg_mountaincar.seed_demonstrations(run.config)
-    with torch.no_grad():
-        errors = [((policy(demos.select("observation").clone())["action"] - demos["action"])
-                   ** 2).mean().item() for policy in (random_start, cloned_start)]
-    assert errors[1] < errors[0]
+    assert _squared_error(cloned_start, demos) < _squared_error(random_start, demos)
 
 
 def test_negative_clone_steps_are_refused(tmp_path, capsys):
