@@ -16,6 +16,6 @@ test:  # one worker process per core (pytest-xdist), each on one torch thread (t
 test-slow:  # the same way
 	$(PYTHON) -m pytest -q -m slow -n auto
 
-lint:  # ruff on everything; mypy on the library (pipeline, modules, recipes: pyproject.toml)
+lint:  # ruff and mypy on everything: pipeline, modules, recipes and tests (pyproject.toml)
 	$(PYTHON) -m ruff check pipeline modules recipes tests
 	$(PYTHON) -m mypy

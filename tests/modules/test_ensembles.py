@@ -18,6 +18,13 @@ from modules.ensembles import (
 )
 
 
+def linear_layers(net: EnsembleQNetwork) -> list[EnsembleLinear]:
+    """The network's layers, input first."""
+    layers = [layer for layer in net.layers if isinstance(layer, EnsembleLinear)]
+    assert len(layers) == len(net.layers)
+    return layers
+
+
 def test_ensemble_linear_equals_one_matmul_per_head() -> None:
     torch.manual_seed(0)
     layer = EnsembleLinear(4, 3, 5)
@@ -34,7 +41,7 @@ def test_ensemble_network_heads_are_independent_and_q_e_starts_near_zero() -> No
     ordinary = q[:, 1:]
     assert ordinary.abs().mean() > 0.1
     assert q[:, 0].abs().max() < 1e-3 * ordinary.abs().max() * 10
-    flat = net.layers[0].weight.reshape(10, -1)
+    flat = linear_layers(net)[0].weight.reshape(10, -1)
     correlation = torch.corrcoef(flat)[~torch.eye(10, dtype=torch.bool)]
     assert correlation.abs().max() < 0.2  # independent draws, 600 weights per head
     assert net(torch.randn(6)).shape == (10, 3)  # unbatched
@@ -44,11 +51,12 @@ def test_ensemble_network_head_equals_its_own_mlp() -> None:
     torch.manual_seed(1)
     net = EnsembleQNetwork(4, 2, num_heads=3, hidden=(8, 5))
     x = torch.randn(9, 4)
+    *hidden, output = linear_layers(net)
     for m in range(3):
         h = x
-        for layer in net.layers[:-1]:
+        for layer in hidden:
             h = torch.relu(h @ layer.weight[m] + layer.bias[m])
-        expected = h @ net.layers[-1].weight[m] + net.layers[-1].bias[m]
+        expected = h @ output.weight[m] + output.bias[m]
         torch.testing.assert_close(net(x)[:, m], expected, rtol=1e-6, atol=1e-6)
 
 
@@ -59,7 +67,7 @@ def test_shared_torso_gets_gradients_from_every_head() -> None:
     for m in range(4):
         torso.zero_grad()
         net(torch.randn(3, 5))[:, m].sum().backward()
-        assert torso.weight.grad.abs().sum() > 0
+        assert torso.weight.grad is not None and torso.weight.grad.abs().sum() > 0
 
 
 def test_action_values_of_one_hot_and_categorical() -> None:
@@ -81,7 +89,7 @@ def test_masked_head_loss_value_and_zero_gradient_where_masked() -> None:
     loss = masked_head_loss(prediction, target, mask, "l2")
     assert loss.item() == pytest.approx((1.0 + 0.0 + 1.0 + 4.0) / 2)
     loss.backward()
-    assert prediction.grad[0, 1].item() == 0.0
+    assert prediction.grad is not None and prediction.grad[0, 1].item() == 0.0
     assert prediction.grad.tolist() == [[1.0, 0.0], [-1.0, -2.0]]  # d/dp (p - t)^2 / B
     with pytest.raises(ValueError, match="bootstrap_mask must have shape"):
         masked_head_loss(prediction, target, mask[:, :1], "l2")

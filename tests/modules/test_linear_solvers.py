@@ -61,6 +61,7 @@ def test_scaled_warm_start_is_never_worse_than_zero():
     lam, b = substochastic_system(30, 0.9, seed=21)
     far = 50 * torch.randn(30, generator=torch.Generator().manual_seed(22), dtype=torch.float64)
     x0 = scaled_warm_start(lambda x: lam @ x, b, far)  # a poor previous solution, rescaled
+    assert x0 is not None
     assert torch.linalg.vector_norm(b - lam @ x0) <= torch.linalg.vector_norm(b)
     assert torch.linalg.vector_norm(b - lam @ far) > torch.linalg.vector_norm(b)
     exact = torch.linalg.solve(lam, b)

@@ -8,7 +8,7 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions import IndependentNormal
 
 from modules.kernels import cross_validated_bandwidth
-from modules.nopg import Bandwidths, NOPGLoss
+from modules.nopg import Bandwidths, NOPGLoss, _Problem
 
 F64 = torch.float64
 
@@ -51,7 +51,8 @@ def one_state_two_actions(terminal_second: bool = False):
 def test_two_sample_mdp_matches_the_hand_computed_solution(backend):
     gamma, theta = 0.9, 0.3
     data, bandwidths = one_state_two_actions()
-    actor = TensorDictModule(ConstantAction(theta), ["observation"], ["action"])
+    policy = ConstantAction(theta)
+    actor = TensorDictModule(policy, ["observation"], ["action"])
     loss = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1), bandwidths=bandwidths,
                     backend=backend, solver_tol=1e-14)
     out = loss(data)
@@ -63,7 +64,7 @@ def test_two_sample_mdp_matches_the_hand_computed_solution(backend):
     torch.testing.assert_close(out["mu"], e / (1 - gamma))
     torch.testing.assert_close(out["return_estimate"], torch.tensor(e1 / (1 - gamma), dtype=F64))
     out["loss_objective"].backward()
-    grad = actor.module.theta.grad
+    grad = policy.theta.grad
     torch.testing.assert_close(grad, torch.tensor([2 * e1 * (1 - e1) / (1 - gamma)], dtype=F64))
 
 
@@ -89,6 +90,12 @@ def random_problem(n=40, seed=0, dtype=F64):
     terminated = torch.rand(n, 1, generator=generator) < 0.1
     s0 = torch.rand(4, 2, generator=generator, dtype=dtype) * 2 - 1
     return transitions(obs, act, next_obs, reward, terminated), s0
+
+
+def prepared(loss: NOPGLoss) -> _Problem:
+    """The kernel problem the loss prepared in its last forward."""
+    assert loss._problem is not None, "the loss has not been called yet"
+    return loss._problem
 
 
 def deterministic_actor(seed=0):
@@ -188,7 +195,7 @@ def test_gradient_has_both_terms_of_eq_5_9():
     loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS)
     full = autograd_gradient(loss, data, actor)
     out = loss(data)
-    problem = loss._problem
+    problem = prepared(loss)
     weights = loss._responsibilities(problem)
     eps0 = loss._initial_weights(problem, weights[data.shape[0]:])
     actor.zero_grad()
@@ -202,7 +209,7 @@ def test_theorem_1_the_solution_satisfies_the_nonparametric_bellman_equation():
     actor = deterministic_actor(seed=5)
     loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS)
     out = loss(data)
-    problem = loss._problem
+    problem = prepared(loss)
     weights = loss._responsibilities(problem)
     p = loss._transition_rows(problem, weights[: data.shape[0]])
     assert bool((p >= 0).all())
@@ -369,7 +376,7 @@ def test_next_state_queries_spread_with_the_next_state_bandwidth_times_its_facto
         assert bool(((other / h_next).log().abs() > 0.5).all())  # the data tell them apart
     # the M samples of phi_i are s'_i + h_next z: per dimension mean 0 and standard deviation
     # h_next (sampling errors ~ h / sqrt(N) and h / sqrt(2 N) for N = n M draws)
-    offsets = (loss._problem.queries[: n * m_samples].reshape(n, m_samples, 2)
+    offsets = (prepared(loss).queries[: n * m_samples].reshape(n, m_samples, 2)
                - next_obs[:, None]).reshape(-1, 2)
     draws = offsets.shape[0]
     assert bool((offsets.mean(0).abs() < 5 * h_next / math.sqrt(draws)).all())
@@ -505,7 +512,7 @@ def test_sparse_solve_reduced_to_the_weighted_samples_equals_the_dense_solve():
     dense = NOPGLoss(actor, **kwargs)
     sparse = NOPGLoss(actor, backend="sparse", num_neighbours=200, solver_tol=1e-12, **kwargs)
     out_dense, out_sparse = dense(data), sparse(data)
-    assert sparse._problem.p_pattern is None  # the reduced path, not the full pattern
+    assert prepared(sparse).p_pattern is None  # the reduced path, not the full pattern
     assert int((out_sparse["mu"] == 0).sum()) > 100  # samples outside A: mu exactly 0
     torch.testing.assert_close(out_sparse["q"], out_dense["q"], rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(out_sparse["mu"], out_dense["mu"], rtol=1e-9, atol=1e-11)
@@ -524,7 +531,7 @@ def test_sparse_solve_with_nothing_to_drop_uses_the_cached_pattern():
     kwargs = dict(gamma=0.9, initial_states=s0, bandwidths=wide)
     sparse = NOPGLoss(actor, backend="sparse", num_neighbours=50, solver_tol=1e-12, **kwargs)
     out_sparse = sparse(data)
-    assert sparse._problem.p_pattern is not None
+    assert prepared(sparse).p_pattern is not None
     out_dense = NOPGLoss(actor, **kwargs)(data)
     torch.testing.assert_close(out_sparse["q"], out_dense["q"], rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(out_sparse["mu"], out_dense["mu"], rtol=1e-9, atol=1e-11)
@@ -537,9 +544,9 @@ def test_sparse_neighbours_are_the_nearest_under_the_state_kernel():
     loss = NOPGLoss(deterministic_actor(), gamma=0.9, initial_states=s0, backend="sparse",
                     bandwidths=BANDWIDTHS, num_neighbours=7)
     loss(data)
-    problem = loss._problem
+    problem = prepared(loss)
     queries = torch.cat([data["next", "observation"], s0])
     sq = ((queries[:, None] - data["observation"][None]) / BANDWIDTHS.state).pow(2).sum(-1)
     expected = torch.topk(sq, 7, dim=1, largest=False).indices.sort(dim=1).values
-    assert torch.equal(problem.neighbours, expected)
+    assert problem.neighbours is not None and torch.equal(problem.neighbours, expected)
     torch.testing.assert_close(problem.log_psi, -0.5 * sq.gather(1, problem.neighbours))

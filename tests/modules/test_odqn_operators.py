@@ -181,8 +181,8 @@ def test_bonus_agrees_with_a_50_digit_reference_in_every_regime(spread: float) -
     getcontext().prec = 50
     heads = [-1.0, -0.3, 0.1, 0.2, 1.0]  # mean 0, largest |head| 1
     next_values = t(heads) * spread  # gamma = eta = 1: the spread picks the regime
-    mean = sum(Decimal(v) for v in next_values.tolist()) / len(heads)
-    log_mean_exp = (sum((Decimal(v) - mean).exp() for v in next_values.tolist())
+    mean = sum((Decimal(v) for v in next_values.tolist()), Decimal(0)) / len(heads)
+    log_mean_exp = (sum(((Decimal(v) - mean).exp() for v in next_values.tolist()), Decimal(0))
                     / len(heads)).ln()
     bonus = optimistic_bonus(next_values, 1.0, 1.0).item()
     # relative only (abs=0): the bonus is ~2e-15 at spread 1e-7 and ~2e-7 near 1e-3, below

@@ -12,6 +12,7 @@ from modules.policies import TanhPolicy, nopg_actor
 def test_deterministic_policy_is_max_action_times_tanh_of_the_network():
     policy = TanhPolicy(obs_dim=1, act_dim=1, hidden=2, max_action=3.0, stochastic=False)
     hidden, output = policy.net[0], policy.net[2]
+    assert isinstance(hidden, torch.nn.Linear) and isinstance(output, torch.nn.Linear)
     with torch.no_grad():  # f(s) = relu(s) + 2 relu(-s) - 0.5
         hidden.weight.copy_(torch.tensor([[1.0], [-1.0]]))
         hidden.bias.zero_()

@@ -1,5 +1,7 @@
 """pipeline/acrobot.py: Gymnasium's Acrobot seen with the 4-D state and two torques of app. D.6."""
 
+from typing import Any
+
 import gymnasium
 import numpy as np
 import torch
@@ -19,14 +21,15 @@ def test_specs_state_and_two_actions():
 def test_observation_is_the_state_and_actions_are_the_outer_torques():
     wrapped = AcrobotStateTwoTorques(gymnasium.make(GYM_ID))
     plain = gymnasium.make(GYM_ID)
+    plain_acrobot: Any = plain.unwrapped  # its state
     observation, _ = wrapped.reset(seed=3)
     plain.reset(seed=3)
-    np.testing.assert_allclose(observation, plain.unwrapped.state, atol=1e-6)
+    np.testing.assert_allclose(observation, plain_acrobot.state, atol=1e-6)
     for action in [0, 1, 1, 0, 1, 1, 1, 0]:
         observation, reward, terminated, truncated, _ = wrapped.step(action)
         _, plain_reward, plain_terminated, _, _ = plain.step(2 * action)  # torque -1 or +1
         # the state's angles are wrapped to [-pi, pi] as the observation's are
-        np.testing.assert_allclose(observation, plain.unwrapped.state, atol=1e-5)
+        np.testing.assert_allclose(observation, plain_acrobot.state, atol=1e-5)
         assert (reward, terminated) == (plain_reward, plain_terminated)
     assert wrapped.observation_space.contains(observation)
 

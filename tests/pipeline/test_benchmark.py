@@ -71,7 +71,8 @@ def test_profile_call_runs_the_call_twice_and_writes_both_reports(tmp_path):
 def test_a_worker_process_returns_its_result_from_a_fresh_process(tmp_path):
     outcome = run_worker_process(WORKER, {"mode": "square", "value": 7}, tmp_path / "w", "s0",
                                  timeout_s=120, cwd=PROJECT_ROOT)
-    assert outcome.error == "" and outcome.result["square"] == 49
+    assert outcome.error == "" and outcome.result is not None
+    assert outcome.result["square"] == 49
     assert outcome.result["pid"] != os.getpid() and outcome.wall_s > 0
     assert json.loads((tmp_path / "w" / "s0.spec.json").read_text()) == {"mode": "square",
                                                                          "value": 7}

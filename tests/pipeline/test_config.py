@@ -1,6 +1,6 @@
 import json
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import pytest
 
@@ -31,7 +31,8 @@ class ToyConfig(RecipeConfig):
         require(self.lr > 0, f"lr must be > 0, got {self.lr}")
 
 
-PRESETS = {"smoke": {"num_frames": 10}, "default": {}, "paper": {"lr": 5e-4}}
+PRESETS: dict[str, dict[str, Any]] = {
+    "smoke": {"num_frames": 10}, "default": {}, "paper": {"lr": 5e-4}}
 
 
 def test_preset_then_flags_override():
@@ -122,15 +123,15 @@ def test_a_recipe_without_checkpoints_has_no_resume_option(capsys):
 
 def test_construction_checks_types_and_validates():
     with pytest.raises(ConfigError, match="num_frames must be int, got 1.5"):
-        ToyConfig(num_frames=1.5)
+        ToyConfig(num_frames=1.5)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="hidden_sizes must be a tuple of int"):
-        ToyConfig(hidden_sizes=[8, 8])
+        ToyConfig(hidden_sizes=[8, 8])  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="loss must be one of"):
-        ToyConfig(loss="l1")
+        ToyConfig(loss="l1")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="lr must be > 0"):
         ToyConfig(lr=0.0)
     with pytest.raises(ConfigError, match="double_dqn must be bool"):
-        ToyConfig(double_dqn=1)
+        ToyConfig(double_dqn=1)  # type: ignore[arg-type]
 
 
 def test_apply_preset_rejects_unknown_names():

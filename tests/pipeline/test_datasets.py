@@ -61,7 +61,7 @@ def assert_identical(a: TensorDictBase, b: TensorDictBase) -> None:
 
 
 def write_npz(path: Path, **arrays: np.ndarray) -> Path:
-    np.savez(path, **arrays)
+    np.savez(path, **arrays)  # type: ignore[arg-type]  # (numpy's stub: allow_pickle)
     return path
 
 
@@ -113,7 +113,7 @@ def test_missing_keys_are_all_listed() -> None:
 
 def test_not_a_tensordict_and_wrong_batch_dims_are_refused() -> None:
     with pytest.raises(DatasetError, match="a dataset is a TensorDict, got dict"):
-        validate_dataset({"observation": torch.zeros(3, 1)})
+        validate_dataset({"observation": torch.zeros(3, 1)})  # type: ignore[arg-type]
     with pytest.raises(DatasetError, match=r"1-D batch size \[n\].*got \[2, 3\]"):
         validate_dataset(make_dataset().reshape(2, 3))
 
@@ -352,7 +352,7 @@ def test_npz_of_strings_or_objects_names_the_array(tmp_path: Path) -> None:
     arrays = npz_arrays()
     arrays["observation"] = np.array([[1.0, 2.0]] * 4 + [None], dtype=object)
     path = tmp_path / "o.npz"
-    np.savez(path, **arrays)
+    np.savez(path, **arrays)  # type: ignore[arg-type]  # (numpy's stub: allow_pickle)
     with pytest.raises(DatasetError, match=rf"^{path}: the array 'observation' holds Python "
                                            r"objects \(dtype object\)"):
         load_npz(path)
@@ -418,7 +418,7 @@ def test_dataset_from_rollout_counts_episodes_from_done() -> None:
 
 
 def test_dataset_from_batched_rollout_numbers_streams_in_order() -> None:
-    batch = torch.stack([pendulum_rollout(7, seed=0), pendulum_rollout(7, seed=1)])  # [2, 7]
+    batch = TensorDict.stack([pendulum_rollout(7, seed=0), pendulum_rollout(7, seed=1)])  # [2, 7]
     td = dataset_from_rollout(batch)
     assert td["episode"].tolist() == [0] * 5 + [1] * 2 + [2] * 5 + [3] * 2
     assert torch.equal(td["observation"][7:], batch[1]["observation"])

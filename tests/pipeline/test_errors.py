@@ -28,7 +28,7 @@ def test_an_input_error_ends_with_its_message_and_exit_code_2(capsys, monkeypatc
 
 
 def test_other_errors_and_results_pass_through():
-    assert run_cli(lambda argv: list(argv), ["a"]) == ["a"]
+    assert run_cli(lambda argv: list(argv or []), ["a"]) == ["a"]
 
     def broken(argv):
         raise RuntimeError("a bug")

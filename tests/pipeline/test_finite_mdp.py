@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import gymnasium
 import pytest
@@ -99,7 +100,7 @@ def test_tables_are_read_only_copies() -> None:
     assert env.transition.dtype == env.reward.dtype == env.initial.dtype == torch.float64
     assert env.terminal.dtype == torch.bool
     with pytest.raises(AttributeError):
-        env.transition = transition
+        env.transition = transition  # type: ignore[misc]  # (read-only: what is tested)
 
 
 # ------------------------------------------------------------------------------ batches
@@ -329,7 +330,8 @@ def test_taxi_is_reproducible_per_seed() -> None:
 @pytest.mark.parametrize("slippery", [True, False])
 def test_frozen_lake_tables_match_gymnasium(map_name: str, slippery: bool) -> None:
     env = frozen_lake_env(map_name=map_name, slippery=slippery)
-    lake = gymnasium.make("FrozenLake-v1", map_name=map_name, is_slippery=slippery).unwrapped
+    lake: Any = gymnasium.make("FrozenLake-v1", map_name=map_name,
+                               is_slippery=slippery).unwrapped  # its tables P, desc, ...
     transition, reward, terminal = env.transition, env.reward, env.terminal
     expected = torch.zeros_like(transition)
     for s in range(lake.observation_space.n):
@@ -371,10 +373,10 @@ def test_toy_text_conflicts_raise() -> None:
 # ------------------------------------------------------------------------------ errors
 
 
-def _bad_tables(problem: str) -> dict[str, object]:
+def _bad_tables(problem: str) -> dict[str, Any]:
     """Arguments of FiniteMDPEnv with one ``problem``."""
     transition, reward, terminal = _two_state_tables(terminal_1=False)
-    kwargs: dict[str, object] = {
+    kwargs: dict[str, Any] = {
         "transition": transition,
         "reward": reward,
         "terminal": terminal,

@@ -233,7 +233,7 @@ def test_sigkill_at_random_moments_leaves_only_complete_rows(tmp_path):
     moments = random.Random(1234)  # a fixed kill schedule (relative to "ready")
     try:
         for child in children:
-            assert child.stdout.readline() == b"ready\n"
+            assert child.stdout is not None and child.stdout.readline() == b"ready\n"
         start = time.monotonic()
         kill_times = [moments.uniform(0.0, 1.0) for _ in children]
         for at, child in sorted(zip(kill_times, children, strict=True), key=lambda x: x[0]):
@@ -244,7 +244,8 @@ def test_sigkill_at_random_moments_leaves_only_complete_rows(tmp_path):
         for child in children:
             child.kill()
             child.wait()
-            child.stdout.close()
+            if child.stdout is not None:
+                child.stdout.close()
     for child, path in zip(children, paths, strict=True):
         assert child.returncode == -signal.SIGKILL
         assert_complete_rows(path)

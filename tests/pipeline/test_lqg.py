@@ -5,6 +5,7 @@ import importlib
 import numpy as np
 import pytest
 import torch
+from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
 from torchrl.envs import check_env_specs
 
@@ -170,7 +171,8 @@ def test_monte_carlo_rejects_bad_arguments() -> None:
             OPTIMIZATION_THETA, PARAMS, policy_std=1.0, episodes=1, generator=_generator()
         )
     with pytest.raises(TypeError, match="torch.Generator"):
-        monte_carlo_return(OPTIMIZATION_THETA, PARAMS, policy_std=1.0, episodes=2, generator=0)
+        monte_carlo_return(OPTIMIZATION_THETA, PARAMS, policy_std=1.0, episodes=2,
+                           generator=0)  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------- argument checks
@@ -291,7 +293,7 @@ def test_behaviour_theta_interpolates_from_on_to_off_policy() -> None:
 def test_dataset_keys_shapes_episodes_and_flags() -> None:
     td = lqg_behaviour_dataset(120, 0.5, PARAMS, policy_std=1.0, generator=_generator())
     assert td.batch_size == (120,)
-    floats = ["observation", "action", ("next", "observation")]
+    floats: list[NestedKey] = ["observation", "action", ("next", "observation")]
     for key in floats:
         assert td[key].shape == (120, 2) and td[key].dtype == torch.float32
     assert td["next", "reward"].shape == (120, 1) and td["next", "reward"].dtype == torch.float32

@@ -14,8 +14,13 @@ from pipeline.offline import train_offline
 
 def test_train_offline_logs_each_evaluation_and_the_best_so_far(tmp_path):
     returns = iter([torch.tensor([1.0, 3.0]), torch.tensor([0.0, 0.0]), torch.tensor([5.0, 7.0])])
-    steps = []
-    train_offline(lambda index: steps.append(index) or {"index": float(index)},
+    steps: list[int] = []
+
+    def update(index: int) -> dict[str, float]:
+        steps.append(index)
+        return {"index": float(index)}
+
+    train_offline(update,
                   objects={}, updates=6, eval_every=2, evaluate=lambda: next(returns),
                   out=tmp_path, run=Run(config=None, preset="smoke", out=tmp_path, resume=False,
                                           overwrite=False, progress=False),
@@ -65,6 +70,7 @@ def test_the_best_policy_is_kept_and_evaluated_on_its_own_episodes_at_the_end(tm
         return {}
 
     def evaluate_copy(copy: torch.nn.Module) -> torch.Tensor:
+        assert isinstance(copy, Scalar)
         heldout_weights.append(copy.w.item())
         return torch.tensor([10.0, 20.0])
 

@@ -1,4 +1,5 @@
 import math
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -20,7 +21,7 @@ from pipeline.pendulum import (
 G, M, L, DT, MAX_SPEED = 10.0, 1.0, 1.0, 0.05, 8.0
 
 
-def angle_normalize(theta: np.ndarray) -> np.ndarray:
+def angle_normalize(theta: np.ndarray | float) -> np.ndarray | float:
     return ((theta + np.pi) % (2 * np.pi)) - np.pi
 
 
@@ -48,7 +49,7 @@ def test_rewards_are_gymnasiums_from_the_bottom():
     policy = TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), torque),
                               ["observation"], ["action"])
     rollout = make_env(ENV_NAME, max_episode_steps=20).rollout(20, policy)
-    reference = gymnasium.make("Pendulum-v1").unwrapped
+    reference: Any = gymnasium.make("Pendulum-v1").unwrapped  # has a settable state
     reference.reset(seed=0)
     reference.state = np.array([math.pi, 0.0])
     expected = [reference.step(np.array([torque]))[1] for _ in range(20)]

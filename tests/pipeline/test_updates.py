@@ -54,7 +54,7 @@ def test_gradient_step_calls_the_target_hook_with_the_delayed_optimiser():
 
 def test_after_step_every_must_be_positive():
     with pytest.raises(ValueError, match="after_step_every must be >= 1"):
-        gradient_step(TwoTermLoss(), lambda: None, [], after_step_every=0)
+        gradient_step(TwoTermLoss(), lambda: TensorDict({}, []), [], after_step_every=0)
 
 
 class SingleLoss(torch.nn.Module):
@@ -104,4 +104,4 @@ def test_loss_total_sums_loss_entries_and_names_the_keys_when_there_is_none():
 
 def test_max_grad_norm_must_be_positive():
     with pytest.raises(ValueError, match="max_grad_norm must be None or > 0"):
-        gradient_step(TwoTermLoss(), lambda: None, [], max_grad_norm=0.0)
+        gradient_step(TwoTermLoss(), lambda: TensorDict({}, []), [], max_grad_norm=0.0)

@@ -13,8 +13,15 @@ TINY = ["--no-progress", "--backends", "sparse", "--sparse-sizes", "18", "32", "
         "--repeats", "2", "--min-repeats", "2"]
 
 
+def run_bench(argv: list[str]) -> pd.DataFrame:
+    """The recipe's table (its ``main`` returns None only in a worker process)."""
+    table = bench_nopg.main(argv)
+    assert table is not None
+    return table
+
+
 def test_smoke_preset_writes_positive_finite_figures_for_every_setting(tmp_path):
-    table = bench_nopg.main(["--preset", "smoke", "--out", str(tmp_path), "--no-progress"])
+    table = run_bench(["--preset", "smoke", "--out", str(tmp_path), "--no-progress"])
     bench = pd.read_csv(tmp_path / "bench.csv")
     config = apply_preset(bench_nopg.BenchNOPGConfig, bench_nopg.PRESETS, "smoke")
     expected = [(s.backend, s.n) for s in bench_nopg.settings_of(config)]
@@ -85,11 +92,11 @@ def test_resume_skips_the_settings_already_done(tmp_path, monkeypatch):
 
     monkeypatch.setattr(bench_nopg, "save_checkpoint", save_then_die)
     with pytest.raises(KeyboardInterrupt):
-        bench_nopg.main([*TINY, "--out", str(out)])
+        run_bench([*TINY, "--out", str(out)])
     first = pd.read_csv(out / "bench.csv")
     assert ran == [0, 1] and len(first) == 2
     monkeypatch.setattr(bench_nopg, "save_checkpoint", real_save)
-    table = bench_nopg.main([*TINY, "--out", str(out), "--resume"])
+    table = run_bench([*TINY, "--out", str(out), "--resume"])
     assert ran == [0, 1, 1]
     bench = pd.read_csv(out / "bench.csv")
     assert list(bench["setting"]) == [0, 1] and list(bench["n"]) == [18, 32]
@@ -98,13 +105,13 @@ def test_resume_skips_the_settings_already_done(tmp_path, monkeypatch):
     metrics = pd.read_csv(out / "metrics.csv")
     assert list(metrics["step"]) == [0, 1]
     # Everything done: a second resume runs nothing.
-    bench_nopg.main([*TINY, "--out", str(out), "--resume"])
+    run_bench([*TINY, "--out", str(out), "--resume"])
     assert ran == [0, 1, 1]
 
 
 def test_a_failing_worker_is_recorded_and_the_others_still_run(tmp_path):
-    table = bench_nopg.main([*TINY, "--out", str(tmp_path), "--solver-max-iter", "1",
-                             "--solver-tol", "1e-300"])
+    table = run_bench([*TINY, "--out", str(tmp_path), "--solver-max-iter", "1",
+                       "--solver-tol", "1e-300"])
     assert (table["ok"] == 0).all()
     assert table["error"].str.startswith("exit code").all()  # the worker's traceback
     metrics = pd.read_csv(tmp_path / "metrics.csv")

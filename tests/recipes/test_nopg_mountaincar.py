@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from modules.policies import nopg_actor
+from modules.policies import TanhPolicy, nopg_actor
 from pipeline import offline
 from pipeline.config import parse_cli
 from pipeline.datasets import mountaincar_human_demos
@@ -69,10 +69,11 @@ def test_the_policy_input_is_standardised_by_the_demonstrations_only_when_asked(
     argv = [*SMOKE, "--seed", "2", "--updates", "10", "--eval-every", "10"]
     run = parse_cli(config, nopg_mountaincar.PRESETS, [*argv, "--out", str(tmp_path / "raw")])
     _, raw = nopg_mountaincar.train(run.config, run)
-    assert raw.module.observation_loc is None
+    assert isinstance(raw.module, TanhPolicy) and raw.module.observation_loc is None
     run = parse_cli(config, nopg_mountaincar.PRESETS,
                     [*argv, "--normalize-policy-input", "true", "--out", str(tmp_path / "std")])
     _, standardised = nopg_mountaincar.train(run.config, run)
+    assert isinstance(standardised.module, TanhPolicy)
     observation = nopg_mountaincar.seed_demonstrations(run.config)["observation"]
     torch.testing.assert_close(standardised.module.observation_loc, observation.mean(0))
     torch.testing.assert_close(standardised.module.observation_scale, observation.std(0))

@@ -1,6 +1,7 @@
 """Determinism, resume equivalence, config checks and learning of recipes/online_baselines.py."""
 
 import json
+from typing import Literal
 
 import pytest
 import torch
@@ -121,7 +122,7 @@ def test_td3_moves_its_target_networks_with_the_delayed_actor_and_sac_after_ever
     assert online_baselines.build_agent(sac, env).target_every == 1
 
 
-def _collected_noise(exploration: str, **fields) -> torch.Tensor:
+def _collected_noise(exploration: Literal["gaussian", "ou"], **fields) -> torch.Tensor:
     """``[frames]`` behaviour-minus-greedy actions of a fresh TD3 agent on the mountain car."""
     config = online_baselines.OnlineBaselinesConfig(algo="td3", task="mountaincar",
                                                     exploration=exploration, **fields)
