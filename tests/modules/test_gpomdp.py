@@ -1,4 +1,5 @@
 import math
+from functools import partial
 
 import pytest
 import torch
@@ -103,11 +104,9 @@ def test_padding_is_ignored_and_an_episode_adds_nothing_after_its_end():
             clean = tuple(x.clone() for x in (rewards, scores, log_ratios))
             for x in clean:
                 x[2, 2:] = 0.0
-            torch.testing.assert_close(
-                gpomdp_gradient(*garbage, gamma=0.8, mask=mask, normalised=normalised,
-                                baseline=baseline),
-                gpomdp_gradient(*clean, gamma=0.8, mask=mask, normalised=normalised,
-                                baseline=baseline))
+            gradient = partial(gpomdp_gradient, gamma=0.8, mask=mask, normalised=normalised,
+                               baseline=baseline)
+            torch.testing.assert_close(gradient(*garbage), gradient(*clean))
     # on-policy: the mean over the 3 episodes of each one's own sum, the third's of 2 steps
     zeros = torch.zeros_like(rewards)
     cumulative = torch.cumsum(scores, 1)
