@@ -6,24 +6,26 @@ human-demonstrated episodes drawn at random (with the seed) from the ten shipped
 library (``pipeline/data/``), without any interaction with the environment. Settings of
 Table B.6: gamma = 0.99, state bandwidth factors (1, 1) and action factor 50 on the
 cross-validated bandwidths, mu_0 from 15 states of the environment's reset distribution,
-1500 updates. Evaluation: the mean undiscounted return of ``eval_episodes`` greedy episodes
-of ``gym:MountainCarContinuous-v0`` from its own initial-state distribution, against the
-demonstrator's (mean 82.4, best 90.9 over the ten demonstrations), and the mean episode length:
-Gymnasium's return is 100 at the goal less 0.1 a^2 per step, so it rewards sparing the force,
-while under section 5.3.4's reward of -1 per step the return is minus the length, which rewards
-arriving early (the demonstrations take 208-499 steps, 358.9 on average). NOPG optimises the
-reward stored with the demonstrations, Gymnasium's; section 5.3.4 says the thesis gave every
-step a reward of -1 instead, which ``--training-reward time`` does (no better on the 4 pairs
-tried: ``results/nopg_mountaincar_2demos_probes.csv``). The policy reads raw observations, as
-in the thesis; ``--normalize-policy-input true`` standardises them (velocity's scale is about
-1/14 of position's), which raises NOPG's estimate on all 10 pairs of 2 demonstrations and
-lowers the return on 6 (same file). ``--clone-steps N`` starts NOPG from the policy cloned
-from the demonstrations (N full-batch Adam steps on the squared error to their actions) instead
-of a random one; the thesis starts from a random policy. Over the 10 pairs of 2 demonstrations,
-300 steps give a median of 89.97 in 106.2 steps, and with ``--training-reward time`` 89.85 in
-107.2 steps, every pair faster than the fastest demonstration (same file); over all 45 pairs
-that variant gives 89.05 in 114.4 steps with 3 pairs that never arrive, the default 87.74 in
-131.25 steps with 11 (``results/nopg_mountaincar_2demos_all_pairs.csv``).
+1500 updates. As section 5.3.4 says, NOPG gives every step a reward of -1 until the goal
+(``--training-reward time``; ``environment`` optimises Gymnasium's reward stored in the
+demonstrations instead). The default starts NOPG from the policy cloned from the
+demonstrations (``--clone-steps 300``: 300 full-batch Adam steps on the squared error to their
+actions); the thesis starts from a random policy, which ``--preset paper`` (or
+``--clone-steps 0``) does. Over all 45 pairs of 2 demonstrations
+(``results/nopg_mountaincar_2demos_all_pairs.csv``) the default gives a median return of 89.05
+in 114.4 steps, with 3 pairs that never reach the goal; ``--preset paper`` 88.05 in 123.9
+steps with 9; Gymnasium's reward from a random start (``--clone-steps 0 --training-reward
+environment``) 87.74 in 131.25 steps with 11. Evaluation: the mean undiscounted return of
+``eval_episodes`` greedy episodes of ``gym:MountainCarContinuous-v0`` from its own
+initial-state distribution, against the demonstrator's (mean 82.4, best 90.9 over the ten
+demonstrations), and the mean episode length: Gymnasium's return is 100 at the goal less
+0.1 a^2 per step, so it rewards sparing the force, while under the reward of -1 per step the
+return is minus the length, which rewards arriving early (the demonstrations take 208-499
+steps, 358.9 on average). The policy reads raw observations, as in the thesis;
+``--normalize-policy-input true`` standardises them (velocity's scale is about 1/14 of
+position's), which raises NOPG's estimate on all 10 pairs of 2 demonstrations and lowers the
+return on 6 (``results/nopg_mountaincar_2demos_probes.csv``, Gymnasium's reward from a random
+start).
 
 Outputs: ``metrics.csv`` (``eval/return_mean`` and ``eval/length_mean`` every ``eval_every``
 updates, NOPG's own ``train/return_estimate``), ``learning_curve.png`` and ``phase_space.png``:
@@ -79,7 +81,7 @@ class NOPGMountainCarConfig(RecipeConfig):
     policy: Literal["deterministic", "stochastic"] = param("deterministic",
                                                           "NOPG-D or NOPG-S.")
     training_reward: Literal["time", "environment"] = param(
-        "environment", "Reward NOPG optimises: 'time' is -1 per step until the goal (section "
+        "time", "Reward NOPG optimises: 'time' is -1 per step until the goal (section "
                        "5.3.4), 'environment' Gymnasium's reward stored in the demonstrations.")
     gamma: float = param(0.99, "Discount factor (Table B.6).")
     updates: int = param(1500, "Policy updates (Table B.6).")
@@ -93,10 +95,10 @@ class NOPGMountainCarConfig(RecipeConfig):
     action_factor: float = param(50.0, "Factor of the cross-validated action bandwidth "
                                        "(Table B.6).")
     initial_states: int = param(15, "States of the reset distribution forming mu_0.")
-    clone_steps: int = param(0, "Full-batch Adam steps (at lr) of behaviour cloning on the "
-                                "demonstrations before NOPG: the policy's (mean) action "
-                                "regresses theirs; 0 starts from the random policy, as the "
-                                "thesis does.")
+    clone_steps: int = param(300, "Full-batch Adam steps (at lr) of behaviour cloning on the "
+                                  "demonstrations before NOPG: the policy's (mean) action "
+                                  "regresses theirs; 0 starts from the random policy, as the "
+                                  "thesis does.")
     backend: Literal["dense", "sparse"] = param("dense", "NOPG backend.")
     num_neighbours: int = param(50, "Neighbours per query of the sparse backend.")
     policy_samples: int = param(15, "Monte-Carlo actions per state for NOPG-S (Table B.6).")
@@ -114,7 +116,7 @@ class NOPGMountainCarConfig(RecipeConfig):
 PRESETS: dict[str, dict] = {
     "smoke": dict(updates=20, eval_every=10, eval_episodes=2),
     "default": {},
-    "paper": {},
+    "paper": dict(clone_steps=0),
 }
 
 

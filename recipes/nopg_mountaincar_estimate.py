@@ -1,15 +1,17 @@
 """Does NOPG's return estimate rank mountain-car policies as the environment does?
 
-NOPG climbs its own estimate ``J(pi) = eps_0^T (I - P_pi)^-1 r`` of the demonstrations'
-kernel model (thesis eq. 5.6-5.10), so it can at best reach the policy that this estimate
-rates highest. This recipe trains NOPG as ``recipes.nopg_mountaincar`` does (same preset,
-``seed``, ``demonstrations`` and ``policy``) into ``OUT/nopg``, then scores with the same
-estimator, on the same demonstrations and initial states, NOPG's greedy policy and the
-energy-pumping controllers ``a = tanh(g v)`` (push along the velocity; from rest, left) for
-each gain ``g`` of ``gains``, at every pair of bandwidth factors of ``state_factors``
-(applied to position and velocity) and ``action_factors`` (Table B.6: 1 and 50). Next to
-each estimate: the policy's mean return over ``eval_episodes`` episodes of
-``gym:MountainCarContinuous-v0`` from the NOPG run's evaluation states, undiscounted (the
+NOPG climbs its own estimate ``J(pi) = eps_0^T (I - P_pi)^-1 r`` of the demonstrations' kernel
+model (thesis eq. 5.6-5.10), so it can at best reach the policy that this estimate rates
+highest. This recipe trains NOPG as ``recipes.nopg_mountaincar`` does (same preset, ``seed``,
+``demonstrations`` and ``policy``), on Gymnasium's reward and from a random policy
+(``--training-reward environment --clone-steps 0`` there), so that the estimate is of the
+return NOPG is judged by and the policy NOPG reaches owes nothing to cloned actions. It trains
+into ``OUT/nopg``, then scores with the same estimator, on the same demonstrations and initial
+states, NOPG's greedy policy and the energy-pumping controllers ``a = tanh(g v)`` (push along
+the velocity; from rest, left) for each gain ``g`` of ``gains``, at every pair of bandwidth
+factors of ``state_factors`` (applied to position and velocity) and ``action_factors`` (Table
+B.6: 1 and 50). Next to each estimate: the policy's mean return over ``eval_episodes`` episodes
+of ``gym:MountainCarContinuous-v0`` from the NOPG run's evaluation states, undiscounted (the
 return NOPG is judged by) and discounted by NOPG's gamma (the return the estimate estimates,
 from the evaluation states rather than mu_0's samples).
 
@@ -120,7 +122,7 @@ def nopg_config(config: NOPGEstimateConfig, preset: str) -> NOPGMountainCarConfi
     """The ``recipes.nopg_mountaincar`` config of the NOPG run this check scores."""
     return apply_preset(NOPGMountainCarConfig, nopg_mountaincar.PRESETS, preset,
                         seed=config.seed, demonstrations=config.demonstrations,
-                        policy=config.policy)
+                        policy=config.policy, training_reward="environment", clone_steps=0)
 
 
 def estimate(base: NOPGMountainCarConfig, policy: TensorDictModule, data: TensorDict,

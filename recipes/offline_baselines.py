@@ -4,8 +4,9 @@ The baselines a practitioner tries first against NOPG (thesis 5.3.4), trained on
 data ``recipes.nopg_cartpole`` and ``recipes.nopg_mountaincar`` train on for the same seed
 (cart-pole: ``dataset_size`` random-agent transitions with the cart started in
 ``+-cart_range``, by default NOPG's ``pipeline.cartpole.DATA_CART_RANGE`` = 0.5; mountain
-car: the seed's subset of ``demonstrations`` human demonstrations), without any interaction
-with the environment:
+car: the seed's subset of ``demonstrations`` human demonstrations, with the Gymnasium reward
+stored in them, where NOPG by default gives every step -1), without any interaction with the
+environment:
 
 - ``ddpg``: TorchRL's ``DDPGLoss`` on the fixed buffer (target actor and critic, soft
   updates). As in the thesis, its figure is the best policy found during training

@@ -104,13 +104,22 @@ def test_cloning_fits_the_demonstrations_actions_better_than_any_constant_action
 def test_clone_steps_start_nopg_from_the_cloned_policy(tmp_path):
     argv = [*SMOKE, "--seed", "1", "--updates", "10", "--eval-every", "10"]
     config = nopg_mountaincar.NOPGMountainCarConfig
-    run = parse_cli(config, nopg_mountaincar.PRESETS, [*argv, "--out", str(tmp_path / "a")])
+    run = parse_cli(config, nopg_mountaincar.PRESETS,
+                    [*argv, "--clone-steps", "0", "--out", str(tmp_path / "a")])
     _, random_start = nopg_mountaincar.train(run.config, run)
     run = parse_cli(config, nopg_mountaincar.PRESETS,
                     [*argv, "--clone-steps", "50", "--out", str(tmp_path / "b")])
     _, cloned_start = nopg_mountaincar.train(run.config, run)
     demos = nopg_mountaincar.seed_demonstrations(run.config)
     assert _squared_error(cloned_start, demos) < _squared_error(random_start, demos)
+
+
+def test_default_is_the_cloned_start_on_minus_one_per_step_and_paper_the_random_start():
+    default = parse_cli(nopg_mountaincar.NOPGMountainCarConfig, nopg_mountaincar.PRESETS, [])
+    paper = parse_cli(nopg_mountaincar.NOPGMountainCarConfig, nopg_mountaincar.PRESETS,
+                      ["--preset", "paper"])
+    assert (default.config.training_reward, default.config.clone_steps) == ("time", 300)
+    assert (paper.config.training_reward, paper.config.clone_steps) == ("time", 0)
 
 
 def test_negative_clone_steps_are_refused(tmp_path, capsys):
@@ -132,9 +141,17 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(backend, tmp_path, 
     assert logged == [10, 20]
 
 
-@pytest.mark.slow(minutes=1)
+@pytest.mark.slow(minutes=3)
 def test_nopg_d_beats_the_demonstrations_it_learns_from(tmp_path):
-    """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2); measured, one thread:
-    93.2 in 71.7 steps on average, above the best of all ten demonstrations (90.9)."""
-    metrics = nopg_mountaincar.main(["--seed", "3", "--out", str(tmp_path), "--no-progress"])
+    """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2 in 301 and 421 steps);
+    measured, one thread: 89.56 in 109.95 steps on average by default (-1 per step, cloned
+    start), and 93.2 in 71.7 steps on Gymnasium's reward from a random start, above the best of
+    all ten demonstrations (90.9)."""
+    metrics = nopg_mountaincar.main(["--seed", "3", "--out", str(tmp_path / "default"),
+                                     "--no-progress"])
+    assert metrics["eval/return_mean"].iloc[-1] > 87.0
+    assert metrics["eval/length_mean"].iloc[-1] < 208  # the fastest of the ten demonstrations
+    metrics = nopg_mountaincar.main(["--seed", "3", "--clone-steps", "0", "--training-reward",
+                                     "environment", "--out", str(tmp_path / "random_start"),
+                                     "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 90.9
