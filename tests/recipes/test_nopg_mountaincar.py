@@ -150,7 +150,7 @@ def test_nopg_d_beats_the_demonstrations_it_learns_from(tmp_path):
     metrics = nopg_mountaincar.main(["--seed", "3", "--out", str(tmp_path / "default"),
                                      "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] > 87.0
-    assert metrics["eval/length_mean"].iloc[-1] < 208  # the fastest of the ten demonstrations
+    assert metrics["eval/length_mean"].iloc[-1] < nopg_mountaincar.DEMONSTRATOR_FEWEST_STEPS
     metrics = nopg_mountaincar.main(["--seed", "3", "--clone-steps", "0", "--training-reward",
                                      "environment", "--out", str(tmp_path / "random_start"),
                                      "--no-progress"])
