@@ -18,6 +18,12 @@ runs of one label, value and seed are refused). CLI::
 
 writes ``OUT.csv`` (one row per method and value) and ``OUT.png``.
 
+Only finished runs are read: a run folder without ``finished.json`` (a run still going,
+stopped or failed; :mod:`pipeline.run_dir`) among a method's runs is an error that names it,
+so that a figure never mixes a half-trained run with finished ones unnoticed.
+``--include-unfinished`` reads such runs as far as they got (and a sweep made before
+``pipeline.sweep`` wrote the mark).
+
 A figure can be redrawn from what earlier runs left in ``results/`` when their run folders are
 gone: ``--table OUT.csv`` takes the rows of an earlier summary as they are, and a curve whose
 ``DIR`` ends in ``.csv`` is a glob of metrics files, one per seed (no config filter)::
@@ -41,6 +47,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.logging import STEP, read_metrics
+from pipeline.run_dir import FINISHED_FILE, is_finished
 
 TABLE_COLUMNS = ["method", "value", "n", "median", "q25", "q75", "mean", "seeds", "values"]
 _SPEC = re.compile(r"^(?P<label>[^=]+)=(?P<dir>[^:@#]+)(?::(?P<filter>[^@#]*))?"
@@ -78,13 +85,16 @@ def parse_source(spec: str) -> Source:
     return Source(match["label"].strip(), Path(match["dir"]), where, step, match["metric"])
 
 
-def runs_of(source: Source) -> list[tuple[dict, pd.DataFrame]]:
-    """``(config, metrics)`` of each run of ``source`` (sorted by path).
+def runs_of(source: Source, *,
+            include_unfinished: bool = False) -> list[tuple[dict, pd.DataFrame]]:
+    """``(config, metrics)`` of each run of ``source`` (sorted by path); runs not marked
+    finished are refused unless ``include_unfinished``.
 
     Raises:
         FileNotFoundError: if no run under the directory matches.
+        ValueError: if a matching run is not marked finished and not ``include_unfinished``.
     """
-    runs = []
+    runs, unfinished = [], []
     for config_path in sorted(source.directory.glob("*/seed_*/config.json")):
         config = json.loads(config_path.read_text())["config"]
         metrics_path = config_path.with_name("metrics.csv")
@@ -92,9 +102,18 @@ def runs_of(source: Source) -> list[tuple[dict, pd.DataFrame]]:
             continue
         if all(str(config.get(key)) == value for key, value in source.where.items()):
             runs.append((config, read_metrics(metrics_path)))
+            if not is_finished(config_path.parent):
+                unfinished.append(config_path.parent.relative_to(source.directory).as_posix())
     if not runs:
-        raise FileNotFoundError(f"no finished run under {source.directory} matches "
+        raise FileNotFoundError(f"no run under {source.directory} matches "
                                 f"{source.where or 'any config'}")
+    if unfinished and not include_unfinished:
+        shown = ", ".join(unfinished[:3]) + (f" and {len(unfinished) - 3} more"
+                                             if len(unfinished) > 3 else "")
+        raise ValueError(f"{len(unfinished)} of the {len(runs)} runs of {source.label!r} under "
+                         f"{source.directory} have no {FINISHED_FILE} (going, stopped or failed, "
+                         f"or swept before the mark existed): {shown}; pass "
+                         "--include-unfinished to read them as far as they got")
     return runs
 
 
@@ -112,11 +131,13 @@ def value_at(metrics: pd.DataFrame, metric: str, step: int | None) -> float:
     return float(rows[metric].iloc[-1])
 
 
-def summarise(sources: Sequence[Source], field_name: str, metric: str) -> pd.DataFrame:
-    """One row per (method, value of ``field_name``): the seeds' values of ``metric``."""
+def summarise(sources: Sequence[Source], field_name: str, metric: str, *,
+              include_unfinished: bool = False) -> pd.DataFrame:
+    """One row per (method, value of ``field_name``): the seeds' values of ``metric``
+    (``include_unfinished`` as for :func:`runs_of`)."""
     values: dict[tuple[str, float], dict[int, float]] = {}
     for source in sources:
-        for config, metrics in runs_of(source):
+        for config, metrics in runs_of(source, include_unfinished=include_unfinished):
             by_seed = values.setdefault((source.label, float(config[field_name])), {})
             seed = int(config["seed"])
             value = value_at(metrics, source.metric or metric, source.step)
@@ -180,16 +201,18 @@ def combine(tables: Sequence[pd.DataFrame]) -> pd.DataFrame:
             .drop(columns="_order").reset_index(drop=True))
 
 
-def metrics_of(source: Source) -> list[pd.DataFrame]:
-    """Each run's metrics: the runs under a sweep folder, or the files matched by a ``DIR``
-    that ends in ``.csv`` (a glob: absolute, or relative to the working directory).
+def metrics_of(source: Source, *, include_unfinished: bool = False) -> list[pd.DataFrame]:
+    """Each run's metrics: the runs under a sweep folder (``include_unfinished`` as for
+    :func:`runs_of`), or the files matched by a ``DIR`` that ends in ``.csv`` (a glob:
+    absolute, or relative to the working directory).
 
     Raises:
-        ValueError: for a config filter on metrics files (they carry no config).
+        ValueError: for a config filter on metrics files (they carry no config), or a run not
+            marked finished, as :func:`runs_of`.
         FileNotFoundError: if nothing matches.
     """
     if source.directory.suffix != ".csv":
-        return [metrics for _, metrics in runs_of(source)]
+        return [metrics for _, metrics in runs_of(source, include_unfinished=include_unfinished)]
     if source.where:
         raise ValueError(f"{source.label}: metrics files carry no config to filter by "
                          f"{source.where}")
@@ -199,12 +222,14 @@ def metrics_of(source: Source) -> list[pd.DataFrame]:
     return [read_metrics(path) for path in paths]
 
 
-def curves(sources: Sequence[Source], metric: str) -> dict[str, pd.DataFrame]:
-    """Per label: the median and quartiles of ``metric`` over seeds at each step."""
+def curves(sources: Sequence[Source], metric: str, *,
+           include_unfinished: bool = False) -> dict[str, pd.DataFrame]:
+    """Per label: the median and quartiles of ``metric`` over seeds at each step
+    (``include_unfinished`` as for :func:`runs_of`)."""
     result = {}
     for source in sources:
         series = [metrics.set_index(STEP)[source.metric or metric]
-                  for metrics in metrics_of(source)]
+                  for metrics in metrics_of(source, include_unfinished=include_unfinished)]
         frame = pd.concat(series, axis=1)
         result[source.label] = pd.DataFrame({"median": frame.median(axis=1),
                                              "q25": frame.quantile(0.25, axis=1),
@@ -260,6 +285,9 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                              "one per seed): an online learner's curve.")
     parser.add_argument("--reference", action="append", default=[],
                         help="LABEL=VALUE: a horizontal reference line.")
+    parser.add_argument("--include-unfinished", action="store_true",
+                        help="Also read runs without finished.json (going, stopped, failed), "
+                             "as far as they got.")
     parser.add_argument("--title", default="", help="Figure title.")
     parser.add_argument("--out", required=True, type=Path, help="Writes OUT.csv and OUT.png.")
     args = parser.parse_args(argv)
@@ -269,9 +297,10 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
         tables = [read_table(path) for path in args.table]
         if args.method:
             tables.append(summarise([parse_source(s) for s in args.method], args.field,
-                                    args.metric))
+                                    args.metric, include_unfinished=args.include_unfinished))
         table = combine(tables)
-        online = curves([parse_source(s) for s in args.curve], args.metric)
+        online = curves([parse_source(s) for s in args.curve], args.metric,
+                        include_unfinished=args.include_unfinished)
         reference = {label: float(value) for label, _, value in
                      (r.rpartition("=") for r in args.reference)}
     except (ValueError, KeyError, FileNotFoundError) as err:

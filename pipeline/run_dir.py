@@ -7,6 +7,9 @@ Layout of ``DIR``::
     DIR/checkpoint.pt    the last checkpoint (see :mod:`pipeline.checkpoint`)
     DIR/*.png            plots
     DIR/log.txt          the console output, where a launcher (``pipeline.sweep``) writes it
+    DIR/finished.json    written by the launcher (``pipeline.sweep``) once the run's command
+                         exited with code 0; a run that starts or resumes removes it, so a
+                         folder without it holds a run that is going, was stopped or failed
 
 A fresh run refuses a folder that already holds results (a checkpoint, a logged row of
 ``metrics.csv`` or any other file but the launcher's ``log.txt``) unless asked to overwrite it,
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import json
 import platform
+from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 
@@ -35,6 +39,7 @@ CONFIG_FILE = "config.json"
 METRICS_FILE = "metrics.csv"
 CHECKPOINT_FILE = "checkpoint.pt"
 LOG_FILE = "log.txt"
+FINISHED_FILE = "finished.json"
 
 
 def prepare_run_dir(run: Run, recipe: str) -> Path:
@@ -54,16 +59,33 @@ def prepare_run_dir(run: Run, recipe: str) -> Path:
         if differences:
             raise ConfigError(f"--resume: the config differs from the run in {out}: "
                               + "; ".join(differences))
+        (out / FINISHED_FILE).unlink(missing_ok=True)
         return out
     if results and not run.overwrite:
         advice = "--resume to continue it, --overwrite" if has_checkpoint else "--overwrite"
         raise ConfigError(f"{out} already holds a run ({', '.join(results)}): pass {advice} "
                           "to start over, or another --out")
-    for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE):
+    for name in (CONFIG_FILE, METRICS_FILE, CHECKPOINT_FILE, FINISHED_FILE):
         (out / name).unlink(missing_ok=True)
     save_config(run.config, config_path, preset=run.preset, recipe=recipe,
                 machine=machine_record())
     return out
+
+
+def mark_finished(out: Path) -> Path:
+    """Write ``out/finished.json`` (the time, UTC): the run in ``out`` ended without error. The
+    file appears whole or not at all (written aside, then renamed)."""
+    path = out / FINISHED_FILE
+    partial = out / f"{FINISHED_FILE}.partial"
+    stamp = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    partial.write_text(json.dumps({"finished_utc": stamp}) + "\n")
+    partial.replace(path)
+    return path
+
+
+def is_finished(out: Path) -> bool:
+    """Whether ``out`` holds a run that ended without error (:func:`mark_finished`)."""
+    return (out / FINISHED_FILE).is_file()
 
 
 def machine_record() -> dict[str, str | int]:

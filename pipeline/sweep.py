@@ -5,12 +5,13 @@ Every run is one subprocess following the recipe CLI convention::
     python -m recipes.NAME --preset PRESET --seed S --out DIR --no-progress [--FIELD-NAME VALUE ...]
 
 which writes ``DIR/metrics.csv`` and ``DIR/config.json``. Run ``s`` of variant ``v`` lives in
-``OUT/v/seed_s`` and its output goes to ``OUT/v/seed_s/log.txt``. A sweep refuses, before it
-starts anything, run directories that already hold results by the recipes' own rule
-(:func:`pipeline.run_dir.held_results`: a checkpoint, a logged row of ``metrics.csv``, a plot;
-what a run that failed before its first row left is no run), so a repeated command never
-destroys results, and a recipe module, preset or ``--vary`` field that the recipe's ``--help``
-does not know; ``existing="resume"``
+``OUT/v/seed_s`` and its output goes to ``OUT/v/seed_s/log.txt``; once its command exits with
+code 0 the sweep writes ``OUT/v/seed_s/finished.json``, which ``pipeline.compare`` reads. A
+sweep refuses, before it starts anything, run directories that already hold results by the
+recipes' own rule (:func:`pipeline.run_dir.held_results`: a checkpoint, a logged row of
+``metrics.csv``, a plot; what a run that failed before its first row left is no run), so a
+repeated command never destroys results, and a recipe module, preset or ``--vary`` field that
+the recipe's ``--help`` does not know; ``existing="resume"``
 (``--resume``) continues the runs that have a checkpoint and starts the others over (a sweep
 stopped half-way, or finished: a finished run resumes to its end at once), and
 ``existing="overwrite"`` (``--overwrite``) starts them all over. :func:`aggregate` summarises
@@ -26,10 +27,12 @@ Outputs of :func:`aggregate`, all in ``OUT``:
   a curve, filter by variant and metric.
 * ``final.csv``, the same columns with one row per (variant, metric): its last step.
 * ``runs.csv``, one row per (variant, seed, metric) with the columns
-  ``variant, seed, metric, last_step, n, final, mean_over_run, min, max``: the metric's last
-  logged value and its step, how many steps logged it, and the mean, minimum and maximum of
-  those values (``mean_over_run`` weighs every logged step alike, the run's average when its
-  rows are evenly spaced, as a recipe's evaluations are).
+  ``variant, seed, metric, last_step, n, final, mean_over_run, min, max, finished``: the
+  metric's last logged value and its step, how many steps logged it, and the mean, minimum and
+  maximum of those values (``mean_over_run`` weighs every logged step alike, the run's average
+  when its rows are evenly spaced, as a recipe's evaluations are); ``finished`` is false for a
+  run still going, stopped or failed (no ``finished.json``, see :mod:`pipeline.run_dir`), whose
+  figures are those of the steps it reached.
 * one ``eval_*.png`` per ``eval/...`` metric, comparing the variants' learning curves (the
   legend names the ``FIELD=VALUE`` items in which they differ, the title those they share).
 
@@ -50,7 +53,7 @@ import pkgutil
 import re
 import subprocess
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,14 +63,22 @@ import numpy as np
 import pandas as pd
 
 from pipeline.logging import STEP, plot_learning_curves, progress, read_metrics, t_interval
-from pipeline.run_dir import CHECKPOINT_FILE, LOG_FILE, METRICS_FILE, held_results
+from pipeline.run_dir import (
+    CHECKPOINT_FILE,
+    FINISHED_FILE,
+    LOG_FILE,
+    METRICS_FILE,
+    held_results,
+    is_finished,
+    mark_finished,
+)
 
 logger = logging.getLogger(__name__)
 
 SUMMARY_COLUMNS = ["variant", "metric", STEP, "n", "mean", "median", "std", "ci95_low",
                    "ci95_high"]
 RUN_COLUMNS = ["variant", "seed", "metric", "last_step", "n", "final", "mean_over_run", "min",
-               "max"]
+               "max", "finished"]
 _FIELD = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _SEED_DIR = re.compile(r"seed_(-?\d+)")
 EXISTING_RUNS = ("refuse", "resume", "overwrite")  # what a sweep does with earlier runs
@@ -295,17 +306,23 @@ def run_command(run_dir: Path, argv: list[str], threads: int = 1) -> int:
 
     Unless the run resumes (``--resume`` in ``argv``), a ``metrics.csv`` left in ``run_dir``
     by an earlier sweep is deleted first, so a run started over that fails before logging
-    cannot pass off old numbers as its own. The run's math libraries get ``threads`` threads
+    cannot pass off old numbers as its own. The run is marked finished
+    (:func:`pipeline.run_dir.mark_finished`) when the command exits with code 0, and not
+    before: an earlier mark is removed first. The run's math libraries get ``threads`` threads
     (``OMP_NUM_THREADS``, unless the caller's environment sets it): parallel runs that each
     spawn a thread per core slow each other down many times.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
     if "--resume" not in argv:
         (run_dir / METRICS_FILE).unlink(missing_ok=True)
+    (run_dir / FINISHED_FILE).unlink(missing_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads))}
     with open(run_dir / LOG_FILE, "wb") as log:
-        return subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                              env=env).returncode
+        returncode = subprocess.run(argv, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                    env=env).returncode
+    if returncode == 0:
+        mark_finished(run_dir)
+    return returncode
 
 
 def _run_locally(
@@ -353,7 +370,8 @@ def aggregate(out_dir: str | Path) -> pd.DataFrame:
     (ddof=1) and the 95% t-interval; where a run repeats a step, its last value of each
     metric counts. Writes ``summary.csv``, ``final.csv``, ``runs.csv`` and one PNG per
     ``eval/...`` metric to ``out_dir`` (layout in the module docstring). Runs that stopped
-    early (a failed run's partial metrics) count at the steps they reached, as ``n`` shows.
+    early (a failed run's partial metrics) count at the steps they reached, as ``n`` and the
+    ``finished`` column of ``runs.csv`` show.
 
     Returns:
         The summary table, sorted by variant, metric and step.
@@ -367,7 +385,7 @@ def aggregate(out_dir: str | Path) -> pd.DataFrame:
     summary = summarize(values)
     summary.to_csv(out_dir / "summary.csv", index=False)
     final_values(summary).to_csv(out_dir / "final.csv", index=False)
-    run_values(values).to_csv(out_dir / "runs.csv", index=False)
+    run_values(values, _finished_runs(out_dir)).to_csv(out_dir / "runs.csv", index=False)
     _plot_eval_metrics(runs, out_dir)
     return summary
 
@@ -392,18 +410,22 @@ def final_values(summary: pd.DataFrame) -> pd.DataFrame:
     return summary.loc[last].reset_index(drop=True)
 
 
-def run_values(values: pd.DataFrame) -> pd.DataFrame:
+def run_values(values: pd.DataFrame, finished: Collection[tuple[str, int]]) -> pd.DataFrame:
     """Per (variant, seed, metric) figures of each run of a long table of values.
 
-    ``values`` has the columns ``variant, seed, metric, step, value``; the result has
-    :data:`RUN_COLUMNS` (see the module docstring), sorted by variant, seed and metric.
+    ``values`` has the columns ``variant, seed, metric, step, value``, ``finished`` the
+    (variant, seed) of the runs that finished; the result has :data:`RUN_COLUMNS` (see the
+    module docstring), sorted by variant, seed and metric.
     """
     ordered = values.sort_values(["variant", "seed", "metric", STEP], kind="stable")
     grouped = ordered.groupby(["variant", "seed", "metric"], sort=True)
     stats = grouped.agg(last_step=(STEP, "last"), n=("value", "count"),
                         final=("value", "last"), mean_over_run=("value", "mean"),
                         min=("value", "min"), max=("value", "max"))
-    return stats.reset_index()[RUN_COLUMNS]
+    table = stats.reset_index()
+    table["finished"] = [(variant, seed) in finished
+                         for variant, seed in zip(table["variant"], table["seed"], strict=True)]
+    return table[RUN_COLUMNS]
 
 
 def parse_vary(specs: Sequence[str]) -> list[Variant]:
@@ -526,6 +548,16 @@ def _load_runs(out_dir: Path) -> dict[tuple[str, int], pd.DataFrame]:
     if not runs:
         raise ValueError(f"no run metrics under {out_dir} (expected VARIANT/seed_S/metrics.csv)")
     return runs
+
+
+def _finished_runs(out_dir: Path) -> set[tuple[str, int]]:
+    """(variant, seed) of the runs under ``out_dir`` marked finished."""
+    finished = set()
+    for run_dir in out_dir.glob("*/seed_*"):
+        match = _SEED_DIR.fullmatch(run_dir.name)
+        if match and is_finished(run_dir):
+            finished.add((run_dir.parent.name, int(match.group(1))))
+    return finished
 
 
 def _long_values(runs: dict[tuple[str, int], pd.DataFrame]) -> pd.DataFrame:

@@ -7,13 +7,16 @@ import pytest
 
 from pipeline import compare
 from pipeline.compare import Source, parse_source, summarise
+from pipeline.run_dir import FINISHED_FILE, mark_finished
 
 
-def write_run(root, variant, seed, config, rows):
+def write_run(root, variant, seed, config, rows, finished=True):
     folder = root / variant / f"seed_{seed}"
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps({"config": {**config, "seed": seed}}))
     pd.DataFrame(rows).to_csv(folder / "metrics.csv", index=False)
+    if finished:
+        mark_finished(folder)
 
 
 @pytest.fixture
@@ -65,7 +68,7 @@ def test_the_same_label_pools_two_sweeps_and_bad_sources_name_the_problem(sweep,
     table = summarise([Source("A", sweep, {"algo": "a"}), Source("A", other)], "dataset_size",
                       "eval/return_mean")
     assert list(table["value"]) == [100.0, 1000.0, 3000.0]
-    with pytest.raises(FileNotFoundError, match="no finished run"):
+    with pytest.raises(FileNotFoundError, match="no run under"):
         summarise([Source("C", sweep, {"algo": "c"})], "dataset_size", "eval/return_mean")
     with pytest.raises(KeyError, match="no row at step 15"):
         summarise([Source("A", sweep, {}, 15)], "dataset_size", "eval/return_mean")
@@ -81,6 +84,36 @@ def test_two_runs_of_one_label_value_and_seed_are_refused(sweep):
     with pytest.raises(ValueError, match="have seed 0"):
         summarise([Source("A", sweep, {"algo": "a"}), Source("A", sweep, {"algo": "a"})],
                   "dataset_size", "eval/return_mean")
+
+
+def test_a_run_not_marked_finished_is_refused_unless_unfinished_runs_are_included(
+        sweep, tmp_path, capsys):
+    """Seed 3 of algo a at size 100 stopped half-way (step 10 only, no finished.json): it would
+    pull the median of that value from 11 to 11.5 unnoticed."""
+    write_run(sweep, "algo=a,dataset_size=100", 3, {"algo": "a", "dataset_size": 100},
+              {"step": [10], "eval/return_mean": [12.0]}, finished=False)
+    source = Source("A", sweep, {"algo": "a"})
+    with pytest.raises(ValueError, match=rf"1 of the 7 runs of 'A' under .* have no "
+                                         rf"{FINISHED_FILE} .*: algo=a,dataset_size=100/seed_3;"):
+        summarise([source], "dataset_size", "eval/return_mean")
+    with pytest.raises(ValueError, match="--include-unfinished"):
+        compare.curves([source], "eval/return_mean")
+    table = summarise([source], "dataset_size", "eval/return_mean", include_unfinished=True)
+    assert table["n"].tolist() == [4, 3] and table["median"].tolist() == [11.5, 101.0]
+    curve = compare.curves([source], "eval/return_mean", include_unfinished=True)["A"]
+    assert curve["n"].tolist() == [7, 6]  # the stopped run has no row at step 20
+    summarise([Source("B", sweep, {"algo": "b"})], "dataset_size", "eval/return_mean")
+    for marker in sweep.glob("algo=b,*/seed_*/" + FINISHED_FILE):
+        marker.unlink()  # a sweep made before the mark existed
+    with pytest.raises(ValueError, match=r"6 of the 6 runs .*/seed_1, .*/seed_2 and 3 more;"):
+        summarise([Source("B", sweep, {"algo": "b"})], "dataset_size", "eval/return_mean")
+    argv = ["--field", "dataset_size", "--method", f"A={sweep}:algo=a", "--out",
+            str(tmp_path / "figure")]
+    with pytest.raises(SystemExit) as stopped:
+        compare.main(argv)
+    assert stopped.value.code == 2 and "seed_3" in capsys.readouterr().err
+    assert not (tmp_path / "figure.csv").exists()
+    assert compare.main([*argv, "--include-unfinished"])["n"].tolist() == [4, 3]
 
 
 def test_curves_and_the_cli_write_the_table_and_the_figure(sweep, tmp_path):

@@ -13,9 +13,12 @@ from pipeline.config import ConfigError, RecipeConfig, Run, param
 from pipeline.run_dir import (
     CHECKPOINT_FILE,
     CONFIG_FILE,
+    FINISHED_FILE,
     LOG_FILE,
     METRICS_FILE,
     held_results,
+    is_finished,
+    mark_finished,
     prepare_run_dir,
 )
 
@@ -131,3 +134,18 @@ def test_resume_accepts_a_run_started_on_another_machine(tmp_path):
     config_path.write_text(json.dumps(saved))
     assert prepare_run_dir(run_in(tmp_path, resume=True), RECIPE) == tmp_path
     assert json.loads(config_path.read_text())["machine"]["processor"] == "elsewhere"
+
+
+def test_the_finished_mark_is_written_whole_and_removed_when_the_run_goes_again(tmp_path):
+    out = started(tmp_path / "run", rows=2, checkpoint=True)
+    assert not is_finished(out)
+    path = mark_finished(out)
+    assert path == out / FINISHED_FILE and is_finished(out)
+    assert "finished_utc" in json.loads(path.read_text())
+    assert sorted(entry.name for entry in out.iterdir()) == [CHECKPOINT_FILE, CONFIG_FILE,
+                                                            FINISHED_FILE, METRICS_FILE]
+    assert prepare_run_dir(run_in(out, resume=True), RECIPE) == out
+    assert not is_finished(out)  # a resumed run has not finished until it ends again
+    mark_finished(out)
+    prepare_run_dir(run_in(out, overwrite=True), RECIPE)
+    assert not is_finished(out)

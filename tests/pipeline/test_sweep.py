@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from pipeline.run_dir import is_finished, mark_finished
 from pipeline.sweep import (
     RUN_COLUMNS,
     SUMMARY_COLUMNS,
@@ -176,6 +177,9 @@ def test_failed_runs_are_reported_and_raise_after_the_others_finish(
     assert sum("failed with exit code 1" in r.getMessage() for r in caplog.records) == 2
     for seed in (0, 1):
         assert (tmp_path / "good" / f"seed_{seed}" / "metrics.csv").exists()
+        assert is_finished(tmp_path / "good" / f"seed_{seed}")
+        assert not is_finished(tmp_path / "bad" / f"seed_{seed}")
+    assert pd.read_csv(tmp_path / "runs.csv")["finished"].all()
     summary = pd.read_csv(tmp_path / "summary.csv")
     assert set(summary["variant"]) == {"good"}
     pd.testing.assert_frame_equal(error.summary, summary)
@@ -185,10 +189,12 @@ def test_a_run_started_over_loses_its_stale_metrics_even_if_it_fails(tmp_path, r
     stale = tmp_path / "default" / "seed_0" / "metrics.csv"
     stale.parent.mkdir(parents=True)
     stale.write_text("step,eval/return_mean\n0,99.0\n")
+    mark_finished(stale.parent)
     with pytest.raises(SweepError):
         run_sweep(RECIPE, [0], [Variant("default", {"scale": -1})], out_dir=tmp_path,
                   show_progress=False, existing="overwrite")
     assert not stale.exists()
+    assert not is_finished(stale.parent)  # nor does the earlier run's mark stay
     assert not (tmp_path / "summary.csv").exists()
 
 
@@ -271,6 +277,8 @@ def test_aggregate_hand_made_runs(tmp_path):
     # Variant B: one seed, so no spread; a torn last line is ignored.
     write_csv(tmp_path / "B/seed_3/metrics.csv", "step,eval/return_mean\n0,2.5\n5,3.5\n10,4")
     write_csv(tmp_path / "B/notes/metrics.csv", "step,eval/return_mean\n0,1000.0\n")
+    for seed in (0, 1):  # seed 2 of A and seed 3 of B did not finish
+        mark_finished(tmp_path / f"A/seed_{seed}")
 
     summary = aggregate(tmp_path)
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "summary.csv"), summary)
@@ -326,6 +334,7 @@ def test_aggregate_hand_made_runs(tmp_path):
         [0, 1, 5.0, 5.0, 5.0, 5.0],
         [5, 2, 3.5, 3.0, 2.5, 3.5],  # the torn line is not a value
     ]), rel=1e-12)
+    assert runs["finished"].tolist() == [True] * 4 + [False] * 3
     assert (tmp_path / "eval_return_mean.png").read_bytes().startswith(b"\x89PNG")
 
 
