@@ -537,14 +537,21 @@ def _check_unique(what: str, items: Sequence[Any]) -> None:
         raise ValueError(f"repeated {what}: {', '.join(repeated)}")
 
 
+def _run_dirs(out_dir: Path) -> Iterator[tuple[tuple[str, int], Path]]:
+    """``(variant, seed)`` and folder of each ``out_dir/VARIANT/seed_S``, sorted by path."""
+    for run_dir in sorted(out_dir.glob("*/seed_*")):
+        match = _SEED_DIR.fullmatch(run_dir.name)
+        if match:
+            yield (run_dir.parent.name, int(match.group(1))), run_dir
+
+
 def _load_runs(out_dir: Path) -> dict[tuple[str, int], pd.DataFrame]:
     """Each run's metrics by (variant, seed), one row per step (last value per metric)."""
     runs = {}
-    for path in sorted(out_dir.glob("*/seed_*/metrics.csv")):
-        match = _SEED_DIR.fullmatch(path.parent.name)
-        if match:
-            frame = read_metrics(path).groupby(STEP, sort=True).last()
-            runs[path.parent.parent.name, int(match.group(1))] = frame
+    for run, run_dir in _run_dirs(out_dir):
+        path = run_dir / METRICS_FILE
+        if path.is_file():
+            runs[run] = read_metrics(path).groupby(STEP, sort=True).last()
     if not runs:
         raise ValueError(f"no run metrics under {out_dir} (expected VARIANT/seed_S/metrics.csv)")
     return runs
@@ -552,12 +559,7 @@ def _load_runs(out_dir: Path) -> dict[tuple[str, int], pd.DataFrame]:
 
 def _finished_runs(out_dir: Path) -> set[tuple[str, int]]:
     """(variant, seed) of the runs under ``out_dir`` marked finished."""
-    finished = set()
-    for run_dir in out_dir.glob("*/seed_*"):
-        match = _SEED_DIR.fullmatch(run_dir.name)
-        if match and is_finished(run_dir):
-            finished.add((run_dir.parent.name, int(match.group(1))))
-    return finished
+    return {run for run, run_dir in _run_dirs(out_dir) if is_finished(run_dir)}
 
 
 def _long_values(runs: dict[tuple[str, int], pd.DataFrame]) -> pd.DataFrame:
