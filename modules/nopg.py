@@ -22,6 +22,20 @@ obtained here by solving ``Lambda q = r`` and ``Lambda^T mu = eps_0`` with ``q``
 held constant in the surrogate ``eps_0(theta)^T q + mu^T P(theta) q`` (adjoint
 differentiation); ``loss_objective`` has the value ``-J`` and the gradient ``-grad J``.
 
+A known action cost (``action_cost = c > 0``) charges every step ``c ||a||^2`` at the action
+the policy takes, as in rewards ``r(s, a) = r(s) - c ||a||^2`` (Gymnasium's mountain car:
+``c = 0.1``), whose cost a dataset with few distinct actions cannot tell NOPG for the actions
+in between; the dataset's reward then holds only the rest, ``r_i = r(s_i)``. The Bellman
+equation ``V(s) = sum_j eps_j(s) (r_j + gamma_j V(s'_j)) - c E||pi(s)||^2`` with
+``q_i = r_i + gamma_i V(s'_i)`` is ``Lambda q = r_pi`` with
+
+    r_pi,i = r_i - gamma_i c E_{s' ~ phi_i} E||pi(s')||^2,
+    J = eps_0^T q - c E_{mu_0} E||pi(s)||^2
+
+(``E||pi(s)||^2`` the squared action, for a stochastic actor its mean over the policy), so
+the gradient gains ``mu^T (d r_pi) - c d E_{mu_0} E||pi||^2`` (the surrogate's
+``mu^T r_pi(theta)`` and the initial cost). ``action_cost = 0`` is the thesis's NOPG.
+
 All kernel algebra is in float64 and in log space (weights are softmaxes), so a state far
 from the data still gets the weights of its nearest samples instead of 0/0.
 
@@ -47,6 +61,7 @@ Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -127,6 +142,8 @@ class NOPGLoss(LossModule):
             before normalising over samples (an approximation of eq. 5.5 that moves the
             expectation inside the normalisation, exact in the limit of zero policy variance).
         next_state_samples: samples of each next-state kernel phi_i; 1 uses its mean ``s'_i``.
+        action_cost: ``c >= 0``, the known cost ``c ||a||^2`` of the policy's action at every
+            step (module doc); 0 leaves the dataset's rewards alone.
         solver_tol, solver_max_iter: BiCGSTAB settings of the sparse backend.
         seed: seeds the next-state samples.
     """
@@ -152,7 +169,8 @@ class NOPGLoss(LossModule):
                  next_state_factor: float | Sequence[float] = 1.0,
                  backend: Literal["dense", "sparse"] = "dense", num_neighbours: int = 50,
                  policy_samples: int = 16, gaussian_closed_form: bool = False,
-                 next_state_samples: int = 1, solver_tol: float = 1e-8,
+                 next_state_samples: int = 1, action_cost: float = 0.0,
+                 solver_tol: float = 1e-8,
                  solver_max_iter: int = 1000, seed: int = 0) -> None:
         super().__init__()
         if not 0 < gamma < 1:
@@ -169,6 +187,8 @@ class NOPGLoss(LossModule):
                             ("next_state_samples", next_state_samples)):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
+        if not action_cost >= 0 or math.isinf(action_cost):
+            raise ValueError(f"action_cost must be finite and >= 0, got {action_cost}")
         self.actor_network = actor
         self.stochastic = hasattr(actor, "get_dist")
         if gaussian_closed_form and not self.stochastic:
@@ -182,6 +202,7 @@ class NOPGLoss(LossModule):
         self.policy_samples = policy_samples
         self.gaussian_closed_form = gaussian_closed_form
         self.next_state_samples = next_state_samples
+        self.action_cost = action_cost
         self.solver_tol = solver_tol
         self.solver_max_iter = solver_max_iter
         self.seed = seed
@@ -202,16 +223,20 @@ class NOPGLoss(LossModule):
         """The NOPG loss of the dataset ``tensordict`` (batch ``[n]``) under the actor."""
         problem = self._prepare(tensordict)
         n = problem.rewards.shape[0]
-        weights = self._responsibilities(problem)  # [m, k] or [m, n]
+        weights, squared_actions = self._responsibilities(problem)  # [m, k] or [m, n]; [m]
         m_next = n * self.next_state_samples
         p_rows = self._transition_rows(problem, weights[:m_next])  # [n, M k] or [n, n]
         eps0 = self._initial_weights(problem, weights[m_next:])  # [n]
+        step_cost = self.action_cost * squared_actions  # [m]
+        next_cost = step_cost[:m_next].reshape(n, self.next_state_samples).mean(1)  # [n]
+        rewards = problem.rewards - problem.discounts * next_cost  # [n] r_pi
+        initial_cost = step_cost[m_next:].mean()  # []
         with torch.no_grad():
-            q, mu, residual, iterations = self._solve(problem, p_rows.detach(),
-                                                      eps0.detach())
+            q, mu, residual, iterations = self._solve(problem, p_rows.detach(), eps0.detach(),
+                                                      rewards.detach())
         p_times_q = self._p_matvec(problem, p_rows, q)  # [n], differentiable in p_rows
-        surrogate = eps0 @ q + mu @ p_times_q
-        return_estimate = (eps0 @ q).detach()
+        surrogate = eps0 @ q + mu @ (p_times_q + rewards) - initial_cost
+        return_estimate = (eps0 @ q - initial_cost).detach()
         loss = -(return_estimate + surrogate - surrogate.detach())
         return TensorDict({
             "loss_objective": loss.to(self._actor_dtype()),
@@ -309,8 +334,9 @@ class NOPGLoss(LossModule):
                             generator=generator, dtype=torch.float64)  # [n, M, ds]
         return (means[:, None] + noise * bandwidths.next_state).reshape(-1, means.shape[1])
 
-    def _responsibilities(self, problem: _Problem) -> torch.Tensor:
-        """eps_j(x) at every query ``x`` over its neighbours ``j``: ``[m, k]`` or ``[m, n]``."""
+    def _responsibilities(self, problem: _Problem) -> tuple[torch.Tensor, torch.Tensor]:
+        """eps_j(x) at every query ``x`` over its neighbours ``j`` (``[m, k]`` or ``[m, n]``)
+        and the policy's ``E||pi(x)||^2`` ``[m]``."""
         return self._weights(problem.queries, problem.log_psi, problem.support_actions,
                              problem.bandwidths)
 
@@ -322,28 +348,32 @@ class NOPGLoss(LossModule):
         states = states.to(torch.float64)
         log_psi = -0.5 * scaled_sq_distances(states, problem.states, problem.bandwidths.state)
         with torch.no_grad():
-            return self._weights(states, log_psi, problem.actions, problem.bandwidths)
+            return self._weights(states, log_psi, problem.actions, problem.bandwidths)[0]
 
     def _weights(self, queries: torch.Tensor, log_psi: torch.Tensor,
-                 support_actions: torch.Tensor, bandwidths: Bandwidths) -> torch.Tensor:
+                 support_actions: torch.Tensor, bandwidths: Bandwidths
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Responsibilities at ``queries [m, ds]`` over their support: ``support_actions``
-        ``[n, da]`` (every sample) or ``[m, k, da]`` (each query's neighbours)."""
+        ``[n, da]`` (every sample) or ``[m, k, da]`` (each query's neighbours); and the
+        policy's mean squared action ``E||pi(x)||^2`` ``[m]`` there."""
         h_a = bandwidths.action
         td = TensorDict({self.tensor_keys.observation: queries.to(self._actor_dtype())},
                         batch_size=[queries.shape[0]])
         if not self.stochastic:
-            policy_action = self.actor_network(td).get(self.tensor_keys.action)
-            log_phi = _log_action_kernel(policy_action.to(torch.float64), support_actions, h_a)
-            return torch.softmax(log_psi + log_phi, dim=-1)
+            policy_action = self.actor_network(td).get(self.tensor_keys.action).to(torch.float64)
+            log_phi = _log_action_kernel(policy_action, support_actions, h_a)
+            return torch.softmax(log_psi + log_phi, dim=-1), policy_action.pow(2).sum(-1)
         dist = self.actor_network.get_dist(td)
         if self.gaussian_closed_form:
-            loc, scale = _gaussian_parameters(dist)
-            widths = torch.sqrt(scale.to(torch.float64).pow(2) + h_a.pow(2))  # [m, da]
-            log_phi = _log_action_kernel(loc.to(torch.float64), support_actions, widths)
-            return torch.softmax(log_psi + log_phi, dim=-1)
+            loc, scale = (x.to(torch.float64) for x in _gaussian_parameters(dist))
+            widths = torch.sqrt(scale.pow(2) + h_a.pow(2))  # [m, da]
+            log_phi = _log_action_kernel(loc, support_actions, widths)
+            return (torch.softmax(log_psi + log_phi, dim=-1),
+                    (loc.pow(2) + scale.pow(2)).sum(-1))
         samples = dist.rsample((self.policy_samples,)).to(torch.float64)  # [N, m, da]
         log_phi = torch.stack([_log_action_kernel(a, support_actions, h_a) for a in samples])
-        return torch.softmax(log_psi + log_phi, dim=-1).mean(0)
+        return (torch.softmax(log_psi + log_phi, dim=-1).mean(0),
+                samples.pow(2).sum(-1).mean(0))
 
     def _actor_dtype(self) -> torch.dtype:
         parameter = next(self.actor_network.parameters(), None)
@@ -376,11 +406,10 @@ class NOPGLoss(LossModule):
             return p_rows @ x
         return (p_rows * x[problem.p_columns]).sum(-1)
 
-    def _solve(self, problem: _Problem, p_rows: torch.Tensor, eps0: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
+    def _solve(self, problem: _Problem, p_rows: torch.Tensor, eps0: torch.Tensor,
+               r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
         """``q = Lambda^{-1} r`` and ``mu = Lambda^{-T} eps_0``, the larger residual and the
         iterations of both solves."""
-        r = problem.rewards
         if problem.neighbours is None:
             lam = torch.eye(r.shape[0], dtype=torch.float64) - p_rows
             lu, pivots = torch.linalg.lu_factor(lam)
@@ -388,11 +417,10 @@ class NOPGLoss(LossModule):
             mu = torch.linalg.lu_solve(lu, pivots, eps0[:, None], adjoint=True).squeeze(-1)
             residual = max(_relative_residual(lam @ q, r), _relative_residual(lam.T @ mu, eps0))
             return q, mu, residual, (0, 0)
-        return self._solve_sparse(problem, p_rows, eps0)
+        return self._solve_sparse(problem, p_rows, eps0, r)
 
-    def _solve_sparse(self, problem: _Problem, p_rows: torch.Tensor,
-                      eps0: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
+    def _solve_sparse(self, problem: _Problem, p_rows: torch.Tensor, eps0: torch.Tensor,
+                      r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float, tuple[int, ...]]:
         """Both systems by BiCGSTAB, reduced to the samples that carry weight.
 
         Entries of P below ``tol (1 - gamma) / (10 w)`` are left out: their sum over a row is
@@ -421,7 +449,7 @@ class NOPGLoss(LossModule):
                 problem.p_pattern = CSRPattern.from_entries(
                     torch.arange(n).repeat_interleave(width), p_columns.flatten(), n)
             q, mu, residual, iterations = self._bicgstab_pair(
-                problem.p_pattern.matrices(flat), problem.rewards, eps0, self._warm_start)
+                problem.p_pattern.matrices(flat), r, eps0, self._warm_start)
             self._warm_start = (q, mu)
             return q, mu, residual, iterations
         kept = keep.nonzero().squeeze(1)  # [e] row-major positions
@@ -438,10 +466,10 @@ class NOPGLoss(LossModule):
         warm_start = None if self._warm_start is None else tuple(x[index]
                                                                  for x in self._warm_start)
         q_a, mu_a, residual, iterations = self._bicgstab_pair(
-            pattern.matrices(entries[in_a]), problem.rewards[index], eps0[index],
+            pattern.matrices(entries[in_a]), r[index], eps0[index],
             warm_start)
         q_a = torch.zeros(n, dtype=torch.float64).index_copy_(0, index, q_a)
-        q = problem.rewards.index_add(0, rows, entries * q_a[columns])  # r + P q_A
+        q = r.index_add(0, rows, entries * q_a[columns])  # r + P q_A
         mu = torch.zeros(n, dtype=torch.float64).index_copy_(0, index, mu_a)
         self._warm_start = (q, mu)
         return q, mu, residual, iterations

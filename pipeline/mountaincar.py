@@ -7,3 +7,4 @@ recipes evaluate on ``make_env(ENV_NAME)`` until the goal or the time limit.
 GYM_ID = "MountainCarContinuous-v0"
 ENV_NAME = f"gym:{GYM_ID}"
 EPISODE_STEPS = 999  # the environment's time limit
+GOAL_REWARD = 100.0  # its reward on reaching the goal, before the action cost 0.1 a^2 per step

@@ -65,7 +65,7 @@ from pipeline.envs import make_env
 from pipeline.errors import run_cli
 from pipeline.evaluation import evaluate_episodes
 from pipeline.logging import plot_learning_curves
-from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS, GYM_ID
+from pipeline.mountaincar import ENV_NAME, EPISODE_STEPS, GOAL_REWARD, GYM_ID
 from pipeline.run_dir import METRICS_FILE, prepare_run_dir
 from recipes._nopg import check_nopg_fields, optimise_policy, policy_label
 
@@ -80,9 +80,13 @@ class NOPGMountainCarConfig(RecipeConfig):
                                    "from the ten shipped.")
     policy: Literal["deterministic", "stochastic"] = param("deterministic",
                                                           "NOPG-D or NOPG-S.")
-    training_reward: Literal["time", "environment"] = param(
+    training_reward: Literal["time", "environment", "goal"] = param(
         "time", "Reward NOPG optimises: 'time' is -1 per step until the goal (section "
-                       "5.3.4), 'environment' Gymnasium's reward stored in the demonstrations.")
+                       "5.3.4), 'environment' Gymnasium's reward stored in the demonstrations, "
+                       "'goal' that reward without its action cost (100 at the goal, else 0).")
+    action_cost: float = param(
+        0.0, "c >= 0: NOPG also charges c a^2 at the policy's own action every step "
+             "(NOPGLoss's action_cost); 'goal' with 0.1 is Gymnasium's reward.")
     gamma: float = param(0.99, "Discount factor (Table B.6).")
     updates: int = param(1500, "Policy updates (Table B.6).")
     lr: float = param(1e-2, "Adam learning rate.")
@@ -111,6 +115,8 @@ class NOPGMountainCarConfig(RecipeConfig):
                 f"{self.demonstrations}")
         check_nopg_fields(self, counts=("initial_states", "eval_episodes"), state_dims=2)
         require(self.clone_steps >= 0, f"clone_steps must be >= 0, got {self.clone_steps}")
+        require(0 <= self.action_cost < float("inf"),
+                f"action_cost must be finite and >= 0, got {self.action_cost}")
 
 
 PRESETS: dict[str, dict] = {
@@ -129,11 +135,14 @@ def reset_states(count: int, seed: int) -> torch.Tensor:
 
 
 def with_training_reward(demos: TensorDict, training_reward: str) -> TensorDict:
-    """``demos`` with the reward NOPG optimises: a copy with -1 per step for ``"time"``."""
+    """``demos`` with the reward NOPG optimises: a copy with -1 per step for ``"time"``, with
+    100 at the goal and 0 elsewhere for ``"goal"``."""
     if training_reward == "environment":
         return demos
     data = demos.clone()
-    data["next", "reward"] = -torch.ones_like(demos["next", "reward"])
+    reward = demos["next", "reward"]
+    data["next", "reward"] = (-torch.ones_like(reward) if training_reward == "time"
+                              else GOAL_REWARD * demos["next", "terminated"].to(reward.dtype))
     return data
 
 
@@ -177,7 +186,8 @@ def make_loss(config: NOPGMountainCarConfig, actor: TensorDictModule) -> NOPGLos
                     initial_states=reset_states(config.initial_states, config.seed),
                     state_factor=config.state_factor, action_factor=config.action_factor,
                     backend=config.backend, num_neighbours=config.num_neighbours,
-                    policy_samples=config.policy_samples, seed=config.seed)
+                    policy_samples=config.policy_samples, action_cost=config.action_cost,
+                    seed=config.seed)
 
 
 def train(config: NOPGMountainCarConfig,

@@ -81,6 +81,57 @@ def test_terminal_transition_has_no_future():
                                torch.tensor(e1 / (1 - gamma * e1), dtype=F64))
 
 
+@pytest.mark.parametrize("backend", ["dense", "sparse"])
+def test_action_cost_of_a_constant_action_is_paid_at_every_step(backend):
+    # pi = theta everywhere costs c theta^2 per step: r_pi = r - gamma c theta^2 1 and, with
+    # P = gamma 1 e^T, q and J fall by c theta^2 times the discounted number of future steps
+    gamma, theta, cost = 0.9, 0.3, 0.5
+    data, bandwidths = one_state_two_actions()
+    policy = ConstantAction(theta)
+    actor = TensorDictModule(policy, ["observation"], ["action"])
+    loss = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1), bandwidths=bandwidths,
+                    backend=backend, action_cost=cost, solver_tol=1e-14)
+    out = loss(data)
+    e1 = 1 / (1 + math.exp(2 * theta))
+    torch.testing.assert_close(out["q"], torch.tensor([1.0, 0.0], dtype=F64)
+                               + gamma / (1 - gamma) * (e1 - cost * theta**2))
+    torch.testing.assert_close(out["return_estimate"],
+                               torch.tensor((e1 - cost * theta**2) / (1 - gamma), dtype=F64))
+    out["loss_objective"].backward()
+    torch.testing.assert_close(policy.theta.grad, torch.tensor(
+        [(2 * e1 * (1 - e1) + 2 * cost * theta) / (1 - gamma)], dtype=F64))
+
+
+def test_action_cost_stops_at_a_terminal_transition():
+    gamma, theta, cost = 0.9, -0.2, 0.5
+    data, bandwidths = one_state_two_actions(terminal_second=True)
+    actor = TensorDictModule(ConstantAction(theta), ["observation"], ["action"])
+    out = NOPGLoss(actor, gamma=gamma, initial_states=torch.zeros(1, 1), bandwidths=bandwidths,
+                   action_cost=cost)(data)
+    e1 = 1 / (1 + math.exp(2 * theta))
+    # q_2 = r_2 = 0, q_1 = 1 - gamma c theta^2 + gamma e1 q_1, J = e1 q_1 - c theta^2
+    q1 = (1 - gamma * cost * theta**2) / (1 - gamma * e1)
+    torch.testing.assert_close(out["q"], torch.tensor([q1, 0.0], dtype=F64))
+    torch.testing.assert_close(out["return_estimate"],
+                               torch.tensor(e1 * q1 - cost * theta**2, dtype=F64))
+
+
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_action_cost_of_a_gaussian_policy_is_its_mean_squared_action(closed_form):
+    # one_state_three_actions: J = (eps^T r - c E[a^2]) / (1 - gamma); closed form
+    # E[a^2] = loc^2 + std^2, Monte Carlo the mean over the fixed samples' squares
+    gamma, h_a, cost, loc, std = 0.9, 0.4, 0.3, 0.2, 0.5
+    noise = torch.tensor([-1.3, 0.4, 1.1, 2.0], dtype=F64)
+    data, bandwidths = one_state_three_actions(h_a)
+    plain, costly = (NOPGLoss(constant_gaussian_actor(loc, std, FixedNoiseNormal, noise=noise),
+                              gamma=gamma, initial_states=torch.zeros(1, 1, dtype=F64),
+                              bandwidths=bandwidths, gaussian_closed_form=closed_form,
+                              policy_samples=4, action_cost=c) for c in (0.0, cost))
+    squared = loc**2 + std**2 if closed_form else float((loc + std * noise).pow(2).mean())
+    torch.testing.assert_close(costly(data)["return_estimate"],
+                               plain(data)["return_estimate"] - cost * squared / (1 - gamma))
+
+
 def random_problem(n=40, seed=0, dtype=F64):
     generator = torch.Generator().manual_seed(seed)
     obs = torch.rand(n, 2, generator=generator, dtype=dtype) * 4 - 2
@@ -164,24 +215,28 @@ def autograd_gradient(loss, data, module, seed=None):
     return torch.cat([p.grad.flatten() for p in module.parameters()])
 
 
+@pytest.mark.parametrize("action_cost", [0.0, 0.3])
 @pytest.mark.parametrize("backend", ["dense", "sparse"])
-def test_deterministic_gradient_matches_finite_differences(backend):
+def test_deterministic_gradient_matches_finite_differences(backend, action_cost):
     data, s0 = random_problem()
     actor = deterministic_actor()
     loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS,
-                    backend=backend, num_neighbours=40, solver_tol=1e-13)
+                    backend=backend, num_neighbours=40, solver_tol=1e-13,
+                    action_cost=action_cost)
     # the iterative solver's tolerance (1e-13 relative) bounds the finite differences' accuracy
     torch.testing.assert_close(autograd_gradient(loss, data, actor),
                                finite_difference_gradient(loss, data, actor, step=1e-5),
                                rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("action_cost", [0.0, 0.3])
 @pytest.mark.parametrize("closed_form", [True, False])
-def test_stochastic_gradient_matches_finite_differences(closed_form):
+def test_stochastic_gradient_matches_finite_differences(closed_form, action_cost):
     data, s0 = random_problem(seed=1)
     actor = gaussian_actor(std=0.4)
     loss = NOPGLoss(actor, gamma=0.9, initial_states=s0, bandwidths=BANDWIDTHS,
-                    gaussian_closed_form=closed_form, policy_samples=8)
+                    gaussian_closed_form=closed_form, policy_samples=8,
+                    action_cost=action_cost)
     seed = None if closed_form else 123  # the same Monte-Carlo noise at every evaluation
     torch.testing.assert_close(autograd_gradient(loss, data, actor, seed),
                                finite_difference_gradient(loss, data, actor, seed=seed),
@@ -196,7 +251,7 @@ def test_gradient_has_both_terms_of_eq_5_9():
     full = autograd_gradient(loss, data, actor)
     out = loss(data)
     problem = prepared(loss)
-    weights = loss._responsibilities(problem)
+    weights, _ = loss._responsibilities(problem)
     eps0 = loss._initial_weights(problem, weights[data.shape[0]:])
     actor.zero_grad()
     (eps0 @ out["q"]).backward()
@@ -210,7 +265,7 @@ def test_theorem_1_the_solution_satisfies_the_nonparametric_bellman_equation():
     loss = NOPGLoss(actor, gamma=0.95, initial_states=s0, bandwidths=BANDWIDTHS)
     out = loss(data)
     problem = prepared(loss)
-    weights = loss._responsibilities(problem)
+    weights, _ = loss._responsibilities(problem)
     p = loss._transition_rows(problem, weights[: data.shape[0]])
     assert bool((p >= 0).all())
     torch.testing.assert_close(p.sum(-1), problem.discounts)  # strictly sub-stochastic rows
@@ -477,6 +532,8 @@ def test_bad_bandwidths_are_refused_by_both_backends(bandwidths, message, backen
     (dict(backend="gpu"), "backend must be 'dense' or 'sparse'"),
     (dict(num_neighbours=0), "num_neighbours must be >= 1"),
     (dict(gaussian_closed_form=True), "needs a stochastic"),
+    (dict(action_cost=-0.1), r"action_cost must be finite and >= 0, got -0.1"),
+    (dict(action_cost=float("nan")), "action_cost must be finite and >= 0, got nan"),
 ])
 def test_bad_arguments_are_refused(kwargs, message):
     arguments = dict(gamma=0.9, initial_states=torch.zeros(2, 2)) | kwargs

@@ -56,6 +56,30 @@ def test_time_reward_is_minus_one_per_step_and_leaves_the_demonstrations_alone()
     assert with_training_reward(demos, "environment") is demos
 
 
+def test_goal_reward_is_gymnasiums_without_the_demonstrators_action_cost():
+    demos = mountaincar_human_demos([3, 4])
+    goal = with_training_reward(demos, "goal")["next", "reward"]
+    # Gymnasium's reward is 100 at the goal less 0.1 a^2: adding the cost back leaves the 100
+    torch.testing.assert_close(goal, demos["next", "reward"] + 0.1 * demos["action"].pow(2))
+    assert goal.sum().item() == 200.0 and set(goal.unique().tolist()) == {0.0, 100.0}
+
+
+@pytest.mark.parametrize("value", ["-0.1", "inf"])
+def test_bad_action_costs_are_refused(value, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        nopg_mountaincar.main([*SMOKE, "--action-cost", value, "--out", str(tmp_path / "run")])
+    assert exit_info.value.code == 2
+    assert f"action_cost must be finite and >= 0, got {float(value)}" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_action_cost_reaches_the_loss():
+    run = parse_cli(nopg_mountaincar.NOPGMountainCarConfig, nopg_mountaincar.PRESETS,
+                    ["--action-cost", "0.01"])
+    actor, _ = nopg_actor(2, 1, hidden=4, max_action=1.0, stochastic=False)
+    assert nopg_mountaincar.make_loss(run.config, actor).action_cost == 0.01
+
+
 def test_same_seed_gives_identical_metrics(tmp_path):
     a = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "a")])
     b = nopg_mountaincar.main([*SMOKE, "--seed", "4", "--out", str(tmp_path / "b")])
