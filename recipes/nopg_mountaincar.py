@@ -8,14 +8,22 @@ Table B.6: gamma = 0.99, state bandwidth factors (1, 1) and action factor 50 on 
 cross-validated bandwidths, mu_0 from 15 states of the environment's reset distribution,
 1500 updates. As section 5.3.4 says, NOPG gives every step a reward of -1 until the goal
 (``--training-reward time``; ``environment`` optimises Gymnasium's reward stored in the
-demonstrations instead). The default starts NOPG from the policy cloned from the
-demonstrations (``--clone-steps 300``: 300 full-batch Adam steps on the squared error to their
-actions); the thesis starts from a random policy, which ``--preset paper`` (or
-``--clone-steps 0``) does. Over all 45 pairs of 2 demonstrations
-(``results/nopg_mountaincar_2demos_all_pairs.csv``) the default gives a median return of 89.05
-in 114.4 steps, with 3 pairs that never reach the goal; ``--preset paper`` 88.05 in 123.9
-steps with 9; Gymnasium's reward from a random start (``--clone-steps 0 --training-reward
-environment``) 87.74 in 131.25 steps with 11. Evaluation: the mean undiscounted return of
+demonstrations instead, ``goal`` that reward without its action cost). Two departures from the
+thesis make the default: NOPG starts from the policy cloned from the demonstrations
+(``--clone-steps 300``: 300 full-batch Adam steps on the squared error to their actions), and
+every step also costs ``0.01 a^2`` at the policy's own action (``--action-cost 0.01``,
+``NOPGLoss``'s ``action_cost``: the demonstrations' actions are -1, 0 or 1, so their rewards
+cannot price the actions in between). ``--preset paper`` is the thesis's setting: a random
+start and no action cost. Over all 45 pairs of 2 demonstrations
+(``results/nopg_mountaincar_2demos_all_pairs.csv``) the default gives a median return of 92.40
+in 165.0 steps, with 5 pairs that never reach the goal; without the action cost
+(``--action-cost 0``) 89.05 in 114.4 steps with 3; ``--preset paper`` 88.05 in 123.9 steps
+with 9; Gymnasium's reward from a random start (``--preset paper --training-reward
+environment``) 87.74 in 131.25 steps with 11. The action cost was chosen on the pairs of
+seeds 0-9 among 0.002, 0.005, 0.01 and 0.1 (``results/nopg_mountaincar_2demos_action_cost.csv``):
+0.1, and Gymnasium's own reward with the policy's cost (``--training-reward goal
+--action-cost 0.1``), leave the car standing on 8 of 10 pairs, because NOPG's estimate varies
+little with the policy's pace. Evaluation: the mean undiscounted return of
 ``eval_episodes`` greedy episodes of ``gym:MountainCarContinuous-v0`` from its own
 initial-state distribution, against the demonstrator's (mean 82.4, best 90.9 over the ten
 demonstrations), and the mean episode length: Gymnasium's return is 100 at the goal less
@@ -85,8 +93,9 @@ class NOPGMountainCarConfig(RecipeConfig):
                        "5.3.4), 'environment' Gymnasium's reward stored in the demonstrations, "
                        "'goal' that reward without its action cost (100 at the goal, else 0).")
     action_cost: float = param(
-        0.0, "c >= 0: NOPG also charges c a^2 at the policy's own action every step "
-             "(NOPGLoss's action_cost); 'goal' with 0.1 is Gymnasium's reward.")
+        0.01, "c >= 0: NOPG also charges c a^2 at the policy's own action every step "
+              "(NOPGLoss's action_cost); 0 is the thesis's NOPG; 'goal' with 0.1 is "
+              "Gymnasium's reward.")
     gamma: float = param(0.99, "Discount factor (Table B.6).")
     updates: int = param(1500, "Policy updates (Table B.6).")
     lr: float = param(1e-2, "Adam learning rate.")
@@ -122,7 +131,7 @@ class NOPGMountainCarConfig(RecipeConfig):
 PRESETS: dict[str, dict] = {
     "smoke": dict(updates=20, eval_every=10, eval_episodes=2),
     "default": {},
-    "paper": dict(clone_steps=0),
+    "paper": dict(clone_steps=0, action_cost=0.0),
 }
 
 

@@ -3,9 +3,10 @@
 NOPG climbs its own estimate ``J(pi) = eps_0^T (I - P_pi)^-1 r`` of the demonstrations' kernel
 model (thesis eq. 5.6-5.10), so it can at best reach the policy that this estimate rates
 highest. This recipe trains NOPG as ``recipes.nopg_mountaincar`` does (same preset, ``seed``,
-``demonstrations`` and ``policy``), on Gymnasium's reward and from a random policy
-(``--training-reward environment --clone-steps 0`` there), so that the estimate is of the
-return NOPG is judged by and the policy NOPG reaches owes nothing to cloned actions. It trains
+``demonstrations`` and ``policy``), on Gymnasium's reward, from a random policy and with no
+action cost (``--training-reward environment --clone-steps 0 --action-cost 0`` there), so that
+the estimate is of the return NOPG is judged by and the policy NOPG reaches owes nothing to
+cloned actions. It trains
 into ``OUT/nopg``, then scores with the same estimator, on the same demonstrations and initial
 states, NOPG's greedy policy and the energy-pumping controllers ``a = tanh(g v)`` (push along
 the velocity; from rest, left) for each gain ``g`` of ``gains``, at every pair of bandwidth
@@ -122,7 +123,8 @@ def nopg_config(config: NOPGEstimateConfig, preset: str) -> NOPGMountainCarConfi
     """The ``recipes.nopg_mountaincar`` config of the NOPG run this check scores."""
     return apply_preset(NOPGMountainCarConfig, nopg_mountaincar.PRESETS, preset,
                         seed=config.seed, demonstrations=config.demonstrations,
-                        policy=config.policy, training_reward="environment", clone_steps=0)
+                        policy=config.policy, training_reward="environment", clone_steps=0,
+                        action_cost=0.0)
 
 
 def estimate(base: NOPGMountainCarConfig, policy: TensorDictModule, data: TensorDict,

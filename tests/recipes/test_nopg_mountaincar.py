@@ -75,9 +75,9 @@ def test_bad_action_costs_are_refused(value, tmp_path, capsys):
 
 def test_action_cost_reaches_the_loss():
     run = parse_cli(nopg_mountaincar.NOPGMountainCarConfig, nopg_mountaincar.PRESETS,
-                    ["--action-cost", "0.01"])
+                    ["--action-cost", "0.03"])
     actor, _ = nopg_actor(2, 1, hidden=4, max_action=1.0, stochastic=False)
-    assert nopg_mountaincar.make_loss(run.config, actor).action_cost == 0.01
+    assert nopg_mountaincar.make_loss(run.config, actor).action_cost == 0.03
 
 
 def test_same_seed_gives_identical_metrics(tmp_path):
@@ -138,12 +138,13 @@ def test_clone_steps_start_nopg_from_the_cloned_policy(tmp_path):
     assert _squared_error(cloned_start, demos) < _squared_error(random_start, demos)
 
 
-def test_default_is_the_cloned_start_on_minus_one_per_step_and_paper_the_random_start():
+def test_default_is_the_cloned_start_with_an_action_cost_and_paper_the_thesis_setting():
     default = parse_cli(nopg_mountaincar.NOPGMountainCarConfig, nopg_mountaincar.PRESETS, [])
     paper = parse_cli(nopg_mountaincar.NOPGMountainCarConfig, nopg_mountaincar.PRESETS,
                       ["--preset", "paper"])
-    assert (default.config.training_reward, default.config.clone_steps) == ("time", 300)
-    assert (paper.config.training_reward, paper.config.clone_steps) == ("time", 0)
+    settings = ("training_reward", "clone_steps", "action_cost")
+    assert tuple(getattr(default.config, name) for name in settings) == ("time", 300, 0.01)
+    assert tuple(getattr(paper.config, name) for name in settings) == ("time", 0, 0.0)
 
 
 def test_negative_clone_steps_are_refused(tmp_path, capsys):
@@ -165,17 +166,21 @@ def test_resume_after_a_crash_ends_like_an_uninterrupted_run(backend, tmp_path, 
     assert logged == [10, 20]
 
 
-@pytest.mark.slow(minutes=3)
+@pytest.mark.slow(minutes=4)
 def test_nopg_d_beats_the_demonstrations_it_learns_from(tmp_path):
-    """Seed 3 trains on demonstrations 4 and 8 (returns 87.0 and 81.2 in 301 and 421 steps);
-    measured, one thread: 89.56 in 109.95 steps on average by default (-1 per step, cloned
-    start), and 93.2 in 71.7 steps on Gymnasium's reward from a random start, above the best of
-    all ten demonstrations (90.9)."""
-    metrics = nopg_mountaincar.main(["--seed", "3", "--out", str(tmp_path / "default"),
+    """Seed 0 trains on demonstrations 8 and 9 (returns 81.2 and 87.0 in 421 and 302 steps):
+    measured, one thread, by default 93.18 in 252.2 steps on average, above the best of all ten
+    demonstrations (90.9). Seed 3 trains on demonstrations 4 and 8 (87.0 and 81.2 in 301 and
+    421 steps): without the action cost (-1 per step, cloned start) 89.56 in 109.95 steps, and
+    93.2 in 71.7 steps on Gymnasium's reward from a random start."""
+    metrics = nopg_mountaincar.main(["--seed", "0", "--out", str(tmp_path / "default"),
                                      "--no-progress"])
+    assert metrics["eval/return_mean"].iloc[-1] >= 90.9
+    metrics = nopg_mountaincar.main(["--seed", "3", "--action-cost", "0", "--out",
+                                     str(tmp_path / "no_action_cost"), "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] > 87.0
     assert metrics["eval/length_mean"].iloc[-1] < nopg_mountaincar.DEMONSTRATOR_FEWEST_STEPS
-    metrics = nopg_mountaincar.main(["--seed", "3", "--clone-steps", "0", "--training-reward",
+    metrics = nopg_mountaincar.main(["--seed", "3", "--preset", "paper", "--training-reward",
                                      "environment", "--out", str(tmp_path / "random_start"),
                                      "--no-progress"])
     assert metrics["eval/return_mean"].iloc[-1] >= 90.9

@@ -66,12 +66,18 @@ def test_discounted_steps_and_their_equivalent_episode_length():
 
 
 def test_model_steps_are_minus_the_estimate_of_a_reward_of_minus_one_per_step():
-    base = NOPGMountainCarConfig(seed=1, initial_states=3)
+    base = NOPGMountainCarConfig(seed=1, initial_states=3, action_cost=0.0)
     data = with_training_reward(seed_demonstrations(base), "time")
     policy = TensorDictModule(PumpingController(30.0), ["observation"], ["action"])
     return_estimate, model_steps = check.estimate(base, policy, data, 1.0, 50.0)
     assert 1.0 < model_steps < 100.0  # 1 / (1 - 0.99): the chain reaches the goal
     assert return_estimate == pytest.approx(-model_steps, rel=1e-9)
+
+
+def test_nopg_is_trained_on_gymnasiums_reward_from_a_random_start_without_action_cost():
+    nopg = check.nopg_config(NOPGEstimateConfig(seed=2), "default")
+    assert (nopg.training_reward, nopg.clone_steps, nopg.action_cost) == ("environment", 0, 0.0)
+    assert nopg.seed == 2
 
 
 def test_same_seed_gives_the_same_table(tmp_path):
