@@ -23,7 +23,9 @@ environment``) 87.74 in 131.25 steps with 11. The action cost was chosen on the 
 seeds 0-9 among 0.002, 0.005, 0.01 and 0.1 (``results/nopg_mountaincar_2demos_action_cost.csv``):
 0.1, and Gymnasium's own reward with the policy's cost (``--training-reward goal
 --action-cost 0.1``), leave the car standing on 8 of 10 pairs, because NOPG's estimate varies
-little with the policy's pace. Evaluation: the mean undiscounted return of
+little with the policy's pace. From one demonstration the cost does harm (median 12.8 against
+87.5 without it, 5 seeds); from 5 and 10 its median is 0.2 above none
+(``results/mountaincar_return_vs_demonstrations.csv``). Evaluation: the mean undiscounted return of
 ``eval_episodes`` greedy episodes of ``gym:MountainCarContinuous-v0`` from its own
 initial-state distribution, against the demonstrator's (mean 82.4, best 90.9 over the ten
 demonstrations), and the mean episode length: Gymnasium's return is 100 at the goal less
@@ -95,7 +97,8 @@ class NOPGMountainCarConfig(RecipeConfig):
     action_cost: float = param(
         0.01, "c >= 0: NOPG also charges c a^2 at the policy's own action every step "
               "(NOPGLoss's action_cost); 0 is the thesis's NOPG; 'goal' with 0.1 is "
-              "Gymnasium's reward.")
+              "Gymnasium's reward. From one demonstration use 0: over 5 seeds 0.01 gives a "
+              "median return of 12.8 there, 0 gives 87.5.")
     gamma: float = param(0.99, "Discount factor (Table B.6).")
     updates: int = param(1500, "Policy updates (Table B.6).")
     lr: float = param(1e-2, "Adam learning rate.")
