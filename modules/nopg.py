@@ -61,7 +61,6 @@ Keys read (remappable with ``set_keys``): ``observation``, ``action``,
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -187,7 +186,7 @@ class NOPGLoss(LossModule):
                             ("next_state_samples", next_state_samples)):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
-        if not action_cost >= 0 or math.isinf(action_cost):
+        if not 0 <= action_cost < float("inf"):
             raise ValueError(f"action_cost must be finite and >= 0, got {action_cost}")
         self.actor_network = actor
         self.stochastic = hasattr(actor, "get_dist")
