@@ -238,23 +238,37 @@ def curves(sources: Sequence[Source], metric: str, *,
     return result
 
 
+def series_colors(count: int) -> list[tuple[float, float, float, float]]:
+    """``count`` distinct RGBA colours (the default cycle repeats after 10): up to 20,
+    ``tab20``'s ten dark colours (those of the default ``tab10``) and then its ten light ones;
+    evenly spaced ``turbo`` beyond."""
+    from matplotlib import colormaps
+
+    if count <= 20:
+        return [colormaps["tab20"](2 * i if i < 10 else 2 * (i - 10) + 1) for i in range(count)]
+    return [colormaps["turbo"](i / (count - 1)) for i in range(count)]
+
+
 def plot(table: pd.DataFrame, online: dict[str, pd.DataFrame], out_png: Path, *,
          field_name: str, metric: str, title: str, reference: dict[str, float]) -> Path:
-    """Medians (interquartile bars) against the field, online curves, reference lines."""
+    """Medians (interquartile bars) against the field, online curves, reference lines; every
+    method and curve in its own colour (:func:`series_colors`)."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(8, 5), layout="constrained")
     ax = fig.add_subplot()
-    for label, part in table.groupby("method", sort=False):
+    methods = list(table.groupby("method", sort=False))
+    colors = iter(series_colors(len(methods) + len(online)))
+    for label, part in methods:
         ax.errorbar(part["value"], part["median"],
                     yerr=[part["median"] - part["q25"], part["q75"] - part["median"]],
-                    marker="o", capsize=3, label=f"{label} (n = {int(part['n'].min())}-"
-                                                 f"{int(part['n'].max())} seeds)")
+                    marker="o", capsize=3, color=next(colors),
+                    label=f"{label} (n = {int(part['n'].min())}-{int(part['n'].max())} seeds)")
     for label, curve in online.items():
-        (line,) = ax.plot(curve.index, curve["median"], linestyle="--",
-                          label=f"{label} vs environment steps ({int(curve['n'].max())} seeds)")
-        ax.fill_between(curve.index, curve["q25"], curve["q75"], color=line.get_color(),
-                        alpha=0.15)
+        color = next(colors)
+        ax.plot(curve.index, curve["median"], linestyle="--", color=color,
+                label=f"{label} vs environment steps ({int(curve['n'].max())} seeds)")
+        ax.fill_between(curve.index, curve["q25"], curve["q75"], color=color, alpha=0.15)
     for label, value in reference.items():
         ax.axhline(value, color="grey", linestyle=":", linewidth=1)
         ax.annotate(label, (1, value), xycoords=("axes fraction", "data"), ha="right",

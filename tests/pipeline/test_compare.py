@@ -188,3 +188,18 @@ def test_a_label_of_table_rows_and_of_runs_draws_one_line_and_refuses_repeats(sw
                       f"A={sweep}:algo=a,dataset_size=100", "--out", str(tmp_path / "twice")])
     assert "two rows of one method and value [('A', 100.0)]" in capsys.readouterr().err
     assert not (tmp_path / "twice.csv").exists()
+
+
+@pytest.mark.parametrize("count", [1, 10, 11, 20, 21, 33])
+def test_every_series_of_a_figure_gets_its_own_colour(count):
+    colors = compare.series_colors(count)
+    assert len(colors) == count and len(set(colors)) == count
+    assert all(len(c) == 4 and all(0.0 <= x <= 1.0 for x in c) for c in colors)
+
+
+def test_up_to_ten_series_keep_matplotlibs_default_colours():
+    from matplotlib import colors as mcolors
+    from matplotlib import rcParams
+
+    default_cycle = [mcolors.to_rgba(c) for c in rcParams["axes.prop_cycle"].by_key()["color"]]
+    assert compare.series_colors(10) == default_cycle
