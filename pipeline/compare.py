@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.logging import STEP, read_metrics
+from pipeline.logging import STEP, read_metrics, series_colors
 from pipeline.run_dir import FINISHED_FILE, is_finished
 
 TABLE_COLUMNS = ["method", "value", "n", "median", "q25", "q75", "mean", "seeds", "values"]
@@ -236,17 +236,6 @@ def curves(sources: Sequence[Source], metric: str, *,
                                              "q75": frame.quantile(0.75, axis=1),
                                              "n": frame.count(axis=1)})
     return result
-
-
-def series_colors(count: int) -> list[tuple[float, float, float, float]]:
-    """``count`` distinct RGBA colours (the default cycle repeats after 10): up to 20,
-    ``tab20``'s ten dark colours (those of the default ``tab10``) and then its ten light ones;
-    evenly spaced ``turbo`` beyond."""
-    from matplotlib import colormaps
-
-    if count <= 20:
-        return [colormaps["tab20"](2 * i if i < 10 else 2 * (i - 10) + 1) for i in range(count)]
-    return [colormaps["turbo"](i / (count - 1)) for i in range(count)]
 
 
 def plot(table: pd.DataFrame, online: dict[str, pd.DataFrame], out_png: Path, *,

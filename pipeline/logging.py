@@ -182,6 +182,17 @@ def t_interval(
     return np.asarray(mean) - half, np.asarray(mean) + half
 
 
+def series_colors(count: int) -> list[tuple[float, float, float, float]]:
+    """``count`` distinct RGBA colours (the default cycle repeats after 10): up to 20,
+    ``tab20``'s ten dark colours (those of the default ``tab10``) and then its ten light ones;
+    evenly spaced ``turbo`` beyond."""
+    from matplotlib import colormaps
+
+    if count <= 20:
+        return [colormaps["tab20"](2 * i if i < 10 else 2 * (i - 10) + 1) for i in range(count)]
+    return [colormaps["turbo"](i / (count - 1)) for i in range(count)]
+
+
 def plot_learning_curves(
     runs: Sequence[Sequence[RunLike]],
     metric: str = "eval/return_mean",
@@ -190,7 +201,8 @@ def plot_learning_curves(
     labels: Sequence[str] | None = None,
     title: str | None = None,
 ) -> Path:
-    """Plots one curve per group of runs: the mean over its seeds and a 95% t-interval band.
+    """Plots one curve per group of runs: the mean over its seeds and a 95% t-interval band,
+    each group in its own colour (:func:`series_colors`).
 
     Args:
         runs: groups of runs; each group (one variant) holds the metrics CSV paths or
@@ -220,13 +232,13 @@ def plot_learning_curves(
         raise ValueError(f"got {len(labels)} labels for {len(runs)} groups of runs")
     fig = Figure(figsize=(7, 4.5), layout="constrained")
     ax = fig.add_subplot()
-    for group, label in zip(runs, labels, strict=True):
+    for group, label, color in zip(runs, labels, series_colors(len(runs)), strict=True):
         curves = _aligned_curves(group, metric, label)
         mean, std, n = curves.mean(axis=1), curves.std(axis=1, ddof=1), curves.shape[1]
-        (line,) = ax.plot(curves.index, mean, label=label)
+        ax.plot(curves.index, mean, label=label, color=color)
         if n > 1:
             low, high = t_interval(mean.to_numpy(), std.to_numpy(), np.full(len(mean), n))
-            ax.fill_between(curves.index, low, high, color=line.get_color(), alpha=0.25)
+            ax.fill_between(curves.index, low, high, color=color, alpha=0.25)
     ax.set_xlabel(STEP)
     ax.set_ylabel(metric)
     ax.set_title(title if title is not None else metric)
