@@ -88,7 +88,8 @@ class EnsembleDQNConfig(RecipeConfig):
     buffer_size: int = param(5_000, "Replay memory (Table D.4).")
     batch_size: int = param(32, "Transitions per update (Table D.4).")
     hidden: int = param(100, "ReLU units of each head's hidden layer (Table D.4).")
-    num_heads: int = param(10, "Heads of BDQN and ODQN (ODQN: Q_E and 9 ordinary heads).")
+    num_heads: int = param(10, "Heads of BDQN and ODQN, Table D.4's 10 approximators (ODQN: "
+                           "Q_E and 9 ordinary heads, section 7.2.2's M - 1 BDQN heads).")
     lr: float = param(1e-3, "Adam learning rate (Table D.4).")
     gamma: float = param(0.99, "Discount factor.")
     loss_function: Literal["l2", "smooth_l1"] = param("l2", "Squared error or Huber.")
