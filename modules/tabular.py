@@ -18,7 +18,7 @@ or ``act`` takes one transition or state per run (tensors of shape ``[R]``).
   The ordinary heads all move towards the unbiased ensemble target
   ``r + gamma mean_k max_a' Q~_k(s', a')`` (eq. 7.9), ``Q_E`` towards
   :func:`modules.odqn.exploration_target` (eq. 7.11, no extrinsic reward) with a fixed
-  ``eta`` (1; the thesis gives none for the tabular runs). Per episode an ordinary head
+  ``eta`` (10, the thesis's for OQL: section 7.3, text line 1952). Per episode an ordinary head
   ``k`` is drawn and the optimistic policy ``argmax_a Q~_k(s, a) + Q_E(s, a)`` acts (the
   thesis's OQL always acts optimistically).
   Because the ordinary heads share their target, the ``n``-th central moment of an updated
@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 INIT_STD = 2.0  # N(0, 2^2) initial tables (Table D.1)
-OQL_ETA = 1.0  # OQL's optimism temperature (not in Table D.1: results/oql_eta_sweep.csv)
+OQL_ETA = 10.0  # OQL's optimism temperature (section 7.3; results/oql_eta_sweep.csv: 0.3 to 100)
 EVAL_GENERATOR_OFFSET = 1_000_003  # the evaluation ties' seed, from the agent's seed
 
 

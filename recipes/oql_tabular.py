@@ -4,8 +4,8 @@ the Taxi maze and Frozen Lake 8x8.
 Each algorithm learns ``seeds`` independent runs in lockstep (``modules.tabular`` keeps one
 set of tables per run; ``pipeline.finite_mdp`` steps one copy of the task per run), with the
 settings of Table D.1: step size 0.15, epsilon-greedy 0.01, tables from ``N(0, 2^2)`` (OIQL:
-every entry at the task's largest reward), 10 tables for BQL and OQL, ``eta = 1`` for OQL
-(the thesis gives none; ``results/oql_eta_sweep.csv`` compares 0.3 to 100). Every
+every entry at the task's largest reward), 10 tables for BQL and OQL, and OQL's ``eta = 10``
+(section 7.3, thesis text line 1952; ``results/oql_eta_sweep.csv`` compares 0.3 to 100). Every
 ``eval_every`` steps each run's greedy policy (the majority vote of its ordinary tables) plays
 ``eval_episodes`` episodes on its own copy of the task.
 

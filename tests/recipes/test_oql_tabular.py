@@ -127,7 +127,7 @@ def test_every_agent_learns_a_short_chain_and_oql_explores_it_better_than_ql(tmp
     # agent's greedy policy learns to go there, and that every OQL run finds it. Going right
     # from s2 returns 12 (s4 reached at step 2 of 13), going left 13 / 1000. Measured, runs
     # that found it and greedy return (mean over runs): QL 26, 7.13; OIQL 32, 9.38; BQL 32,
-    # 9.75; OQL 32, 9.38; after a single step the greedy policies return 1.69-2.41. The
+    # 9.75; OQL 32, 8.81; after a single step the greedy policies return 1.69-2.41. The
     # ensemble, not the exploration head, makes OQL's difference from QL here: OQL with
     # eta = 1e-6 (no bonus) also finds it in 32 runs (greedy return 9.94).
     metrics = run_recipe(tmp_path, "--chain-length", "4", "--seeds", "32", "--steps", "2000",
