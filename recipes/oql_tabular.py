@@ -38,8 +38,9 @@ loops.
 
 The discount (not given in the thesis for the tabular runs) is 0.99. Episodes are cut after
 ``N + 9`` steps on the chain (Osband et al.), 200 on Frozen Lake (Gymnasium's limit) and
-300 in the maze (the shortest route collecting all flags takes 28). The runs take minutes
-and write no checkpoint: ``metrics.csv`` is written row by row, and there is no ``--resume``.
+300 in the maze (the shortest route collecting all flags takes 28); the thesis gives no
+episode length, and ``--episode-steps`` sets another. The runs take minutes and write no
+checkpoint: ``metrics.csv`` is written row by row, and there is no ``--resume``.
 """
 
 from __future__ import annotations
@@ -100,6 +101,9 @@ class OQLTabularConfig(RecipeConfig):
                   "own max as in eq. 7.13 (an ablation).")
     q_e_init: float = param(0.0, "OQL: the initial value of every entry of Q_E (the thesis's "
                                  "0; another value is an ablation).")
+    episode_steps: int | None = param(
+        None, "Steps after which an episode is cut (None: the task's, N + 9 on the chain, 300 "
+              "in the maze, 200 on Frozen Lake; another value is an ablation).")
     eval_every: int = param(1_000, "Steps between greedy evaluations.")
     eval_episodes: int = param(1, "Greedy episodes per run and evaluation.")
 
@@ -112,6 +116,8 @@ class OQLTabularConfig(RecipeConfig):
         for name in ("seeds", "eval_every", "eval_episodes"):
             require(getattr(self, name) >= 1, f"{name} must be >= 1, got {getattr(self, name)}")
         require(self.steps >= 1, f"steps must be >= 1, got {self.steps}")
+        require(self.episode_steps is None or self.episode_steps >= 1,
+                f"episode_steps must be None or >= 1, got {self.episode_steps}")
         require(self.steps % self.eval_every == 0,
                 f"steps ({self.steps}) must be a multiple of eval_every ({self.eval_every})")
         require(0 <= self.gamma < 1, f"gamma must be in [0, 1), got {self.gamma}")
@@ -131,11 +137,12 @@ PRESETS: dict[str, dict] = {
 def make_task(config: OQLTabularConfig, *, batch_size: int, seed: int) -> FiniteMDPEnv:
     """``batch_size`` copies of the configured task, seeded with ``seed``."""
     if config.env == "chain":
-        return chain_env(config.chain_length, seed=seed, batch_size=batch_size)
+        return chain_env(config.chain_length, max_steps=config.episode_steps, seed=seed,
+                         batch_size=batch_size)
+    max_steps = config.episode_steps or EPISODE_STEPS[config.env]
     if config.env == "taxi":
-        return taxi_env(max_steps=EPISODE_STEPS["taxi"], seed=seed, batch_size=batch_size)
-    return frozen_lake_env(max_steps=EPISODE_STEPS["frozenlake"], seed=seed,
-                           batch_size=batch_size)
+        return taxi_env(max_steps=max_steps, seed=seed, batch_size=batch_size)
+    return frozen_lake_env(max_steps=max_steps, seed=seed, batch_size=batch_size)
 
 
 def make_agent(algo: str, config: OQLTabularConfig, env: FiniteMDPEnv,

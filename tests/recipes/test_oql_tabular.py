@@ -142,6 +142,14 @@ def test_every_agent_learns_a_short_chain_and_oql_explores_it_better_than_ql(tmp
     assert final["eval/oql/return_mean"] > final["eval/ql/return_mean"]
 
 
+@pytest.mark.parametrize(("env", "episode_steps", "expected"), [
+    ("chain", None, 59), ("chain", 100, 100), ("taxi", None, 300), ("taxi", 1000, 1000),
+    ("frozenlake", None, 200), ("frozenlake", 7, 7)])
+def test_episode_steps_sets_the_task_episode_length(env, episode_steps, expected) -> None:
+    config = oql_tabular.OQLTabularConfig(env=env, episode_steps=episode_steps)
+    assert oql_tabular.make_task(config, batch_size=2, seed=0).max_steps == expected
+
+
 def test_config_errors_name_the_problem(tmp_path, capsys) -> None:
     with pytest.raises(ConfigError, match="unknown algos"):
         oql_tabular.OQLTabularConfig(algos=("ql", "dqn"))
@@ -149,6 +157,8 @@ def test_config_errors_name_the_problem(tmp_path, capsys) -> None:
         oql_tabular.OQLTabularConfig(steps=1500, eval_every=1000)
     with pytest.raises(ConfigError, match="distinct"):
         oql_tabular.OQLTabularConfig(algos=("ql", "ql"))
+    with pytest.raises(ConfigError, match="episode_steps must be None or >= 1"):
+        oql_tabular.OQLTabularConfig(episode_steps=0)
     run_recipe(tmp_path, "--preset", "smoke")
     with pytest.raises(SystemExit) as exit_info:  # no checkpoint, so no --resume
         run_recipe(tmp_path, "--preset", "smoke", "--resume")
