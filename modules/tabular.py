@@ -27,6 +27,13 @@ or ``act`` takes one transition or state per run (tensors of shape ``[R]``).
   ``r + gamma max_a' Q~_k(s', a')`` instead, the form of the deep loss (eq. 7.13); Theorem 9
   then no longer holds. ``q_e_init`` (an ablation) starts every entry of ``Q_E`` at that
   value instead of 0.
+- **Implicit OQL** (Definition 6, the form of section 7.2.2; an ablation, the experiments of
+  Definition 14 use the explicit one to evaluate unbiased values): ``M = 10`` tables from
+  ``N(0, 2^2)``, all moved towards the one OBE target
+  :func:`modules.odqn.optimistic_target` ``r + (1/eta) log mean_j exp(eta gamma max_a'
+  Q_j(s', a'))`` (eq. 7.4; the printed exponent lacks ``eta``); a table drawn per episode
+  acts greedily, and the vote in evaluation is over all tables, each optimistic. Its tables
+  share their target, so Theorem 9 holds for them too.
 
 Behaviour is epsilon-greedy (``epsilon = 0.01``), step size ``alpha = 0.15`` (Table D.1);
 ties between actions are broken uniformly at random. ``greedy_action`` (evaluation) takes
@@ -44,14 +51,16 @@ from abc import ABC, abstractmethod
 import torch
 from torch import Tensor
 
-from modules.odqn import exploration_target
+from modules.odqn import exploration_target, optimistic_target
 
 __all__ = [
     "OQL_ETA",
+    "ImplicitOptimisticQLearning",
     "OptimisticQLearning",
     "QLearning",
     "TabularAgent",
     "bootstrapped_q_learning",
+    "implicit_optimistic_q_learning",
     "majority_vote",
     "optimistic_init_q_learning",
     "optimistic_q_learning",
@@ -193,6 +202,18 @@ class QLearning(TabularAgent):
         return reward.unsqueeze(-1) + discount.unsqueeze(-1) * next_q.amax(-1)  # [R, M]
 
 
+class ImplicitOptimisticQLearning(QLearning):
+    """Implicit OQL (Definition 6): every table moves towards the one OBE target (eq. 7.4)."""
+
+    def __init__(self, tables: Tensor, *, eta: float = OQL_ETA, **kwargs) -> None:
+        super().__init__(tables, **kwargs)
+        self.eta = eta
+
+    def targets(self, reward: Tensor, next_q: Tensor, discount: Tensor) -> Tensor:
+        target = optimistic_target(reward, next_q.amax(-1), discount, self.eta)  # [R]
+        return target.unsqueeze(-1).expand(-1, next_q.shape[1])  # [R, M]
+
+
 class OptimisticQLearning(TabularAgent):
     """OQL (Definition 14): table 0 is ``Q_E``, tables ``1..M-1`` the ordinary heads."""
 
@@ -257,6 +278,16 @@ def optimistic_q_learning(num_states: int, num_actions: int, *, num_tables: int 
     tables[:, 0] = float(q_e_init)
     return OptimisticQLearning(tables, eta=eta, ordinary_target=ordinary_target,
                                generator=generator, **kwargs)
+
+
+def implicit_optimistic_q_learning(num_states: int, num_actions: int, *,
+                                   num_tables: int = 10, eta: float = OQL_ETA, runs: int = 1,
+                                   seed: int = 0, **kwargs) -> ImplicitOptimisticQLearning:
+    """Implicit OQL: ``num_tables`` tables from ``N(0, 2^2)`` on the shared OBE target."""
+    generator = torch.Generator().manual_seed(seed)
+    return ImplicitOptimisticQLearning(
+        _normal_tables(runs, num_tables, num_states, num_actions, generator), eta=eta,
+        generator=generator, **kwargs)
 
 
 def majority_vote(q: Tensor, generator: torch.Generator) -> Tensor:

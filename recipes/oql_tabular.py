@@ -7,7 +7,8 @@ settings of Table D.1: step size 0.15, epsilon-greedy 0.01, tables from ``N(0, 2
 every entry at the task's largest reward), 10 tables for BQL and OQL, and OQL's ``eta = 10``
 (section 7.3, thesis text line 1952; ``results/oql_eta_sweep.csv`` compares 0.3 to 100). Every
 ``eval_every`` steps each run's greedy policy (the majority vote of its ordinary tables) plays
-``eval_episodes`` episodes on its own copy of the task.
+``eval_episodes`` episodes on its own copy of the task. ``--oql-form implicit`` runs the
+OQL of Definition 6 instead (every table on the OBE target, no ``Q_E``; an ablation).
 
 Outputs in ``--out``:
 
@@ -61,6 +62,7 @@ from modules.tabular import (
     OQL_ETA,
     TabularAgent,
     bootstrapped_q_learning,
+    implicit_optimistic_q_learning,
     optimistic_init_q_learning,
     optimistic_q_learning,
     q_learning,
@@ -96,6 +98,10 @@ class OQLTabularConfig(RecipeConfig):
     head_draw: Literal["episode", "run"] = param(
         "episode", "BQL and OQL: draw the acting head at each episode's start (Algorithm 3) "
                    "or once per run (an ablation).")
+    oql_form: Literal["explicit", "implicit"] = param(
+        "explicit", "OQL's form: Q_E and ordinary heads (Definition 14, the thesis's "
+                    "experiments), or every table on the OBE target (Definition 6; an "
+                    "ablation).")
     ordinary_target: Literal["shared", "own"] = param(
         "shared", "OQL's ordinary heads: the shared ensemble target of eq. 7.9, or each its "
                   "own max as in eq. 7.13 (an ablation).")
@@ -125,6 +131,10 @@ class OQLTabularConfig(RecipeConfig):
         require(0 <= self.epsilon <= 1, f"epsilon must be in [0, 1], got {self.epsilon}")
         require(self.num_tables >= 2, f"num_tables must be >= 2, got {self.num_tables}")
         require(self.eta > 0, f"eta must be > 0, got {self.eta}")
+        require(self.oql_form == "explicit"
+                or (self.ordinary_target == "shared" and self.q_e_init == 0.0),
+                "ordinary_target and q_e_init belong to the explicit form of OQL; "
+                "oql_form 'implicit' has neither Q_E nor ordinary heads")
 
 
 PRESETS: dict[str, dict] = {
@@ -158,6 +168,10 @@ def make_agent(algo: str, config: OQLTabularConfig, env: FiniteMDPEnv,
     if algo == "bql":
         return bootstrapped_q_learning(*sizes, num_tables=config.num_tables,
                                        head_draw=config.head_draw, **common)
+    if config.oql_form == "implicit":
+        return implicit_optimistic_q_learning(*sizes, num_tables=config.num_tables,
+                                              eta=config.eta, head_draw=config.head_draw,
+                                              **common)
     return optimistic_q_learning(*sizes, num_tables=config.num_tables, eta=config.eta,
                                  ordinary_target=config.ordinary_target,
                                  q_e_init=config.q_e_init, head_draw=config.head_draw, **common)

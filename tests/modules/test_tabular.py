@@ -8,9 +8,11 @@ import pytest
 import torch
 
 from modules.tabular import (
+    ImplicitOptimisticQLearning,
     OptimisticQLearning,
     QLearning,
     bootstrapped_q_learning,
+    implicit_optimistic_q_learning,
     majority_vote,
     optimistic_init_q_learning,
     optimistic_q_learning,
@@ -107,6 +109,54 @@ def test_oql_terminal_transition_bootstraps_neither_target() -> None:
                                   1.5 + 0.5 * 3.25]), rtol=0, atol=1e-14)
 
 
+def test_implicit_oql_update_hand_computed() -> None:
+    tables = _oql_tables()  # here three ordinary tables: maxima at state 1 are 0.5, 1, 4
+    agent = ImplicitOptimisticQLearning(tables.clone(), eta=2.0, lr=0.5, gamma=0.5,
+                                        generator=torch.Generator().manual_seed(0))
+    agent.update(one(0), one(0), t([2.0]), one(1), torch.tensor([False]))
+    # every table on r + (1 / eta) log mean_j exp(eta gamma v_j), eta gamma v = (0.5, 1, 4)
+    target = 2.0 + 0.5 * math.log((math.exp(0.5) + math.exp(1.0) + math.exp(4.0)) / 3)
+    torch.testing.assert_close(agent.tables[0, :, 0, 0],
+                               0.5 * tables[0, :, 0, 0] + 0.5 * target, rtol=0, atol=1e-14)
+    # above the ensemble-mean target 2 + 0.5 * 5.5 / 3 (the bonus U >= 0), below the max 4
+    assert 2.0 + 0.5 * 5.5 / 3 < target < 2.0 + 0.5 * 4.0
+    agent.update(one(1), one(1), t([1.0]), one(0), torch.tensor([True]))
+    torch.testing.assert_close(agent.tables[0, :, 1, 1], 0.5 * tables[0, :, 1, 1] + 0.5,
+                               rtol=0, atol=1e-14)  # terminated: the target is r = 1
+
+
+def test_implicit_oql_with_identical_tables_is_q_learning() -> None:
+    single = 2.0 * torch.randn(1, 1, 5, 2, generator=torch.Generator().manual_seed(4),
+                               dtype=torch.float64)
+    implicit = ImplicitOptimisticQLearning(single.expand(1, 4, 5, 2).clone(), eta=10.0,
+                                           generator=torch.Generator().manual_seed(0))
+    ql = QLearning(single.clone(), generator=torch.Generator().manual_seed(0))
+    for state, action, reward, next_state in [(0, 1, 1.0, 2), (2, 0, 0.0, 4), (4, 1, 2.0, 0)]:
+        for agent in (implicit, ql):
+            agent.update(one(state), one(action), t([reward]), one(next_state),
+                         torch.tensor([False]))
+    for table in range(4):
+        torch.testing.assert_close(implicit.tables[:, table], ql.tables[:, 0], rtol=0,
+                                   atol=1e-14)
+
+
+@pytest.mark.parametrize("order", [2, 3])
+def test_implicit_oql_central_moments_scale_by_one_minus_alpha_to_the_n(order: int) -> None:
+    agent = implicit_optimistic_q_learning(6, 3, num_tables=8, runs=4, seed=order, lr=0.3)
+
+    def moment() -> torch.Tensor:  # [R] n-th central moment of cell (2, 1) over the tables
+        cell = agent.tables[:, :, 2, 1]  # [R, M]
+        return ((cell - cell.mean(-1, keepdim=True)) ** order).mean(-1)
+
+    before = moment()
+    for step in range(3):
+        agent.update(torch.full((4,), 2), torch.ones(4, dtype=torch.long),
+                     t([0.0, 1.0, -1.0, 0.5]), torch.tensor([0, 3, 2, 5]),
+                     torch.tensor([False, False, True, False]))
+        torch.testing.assert_close(moment(), before * 0.7 ** (order * (step + 1)),
+                                   rtol=1e-9, atol=1e-14)
+
+
 @pytest.mark.parametrize("order", [2, 3])
 def test_theorem_9_central_moments_scale_by_one_minus_alpha_to_the_n(order: int) -> None:
     agent = optimistic_q_learning(6, 3, num_tables=8, runs=4, seed=order, lr=0.3)
@@ -187,7 +237,8 @@ def test_q_e_init_sets_only_the_exploration_table() -> None:
     assert torch.equal(default.tables[:, 1:], lifted.tables[:, 1:])  # the same ordinary draws
 
 
-@pytest.mark.parametrize("factory", [bootstrapped_q_learning, optimistic_q_learning])
+@pytest.mark.parametrize("factory", [bootstrapped_q_learning, optimistic_q_learning,
+                                     implicit_optimistic_q_learning])
 def test_head_draw_run_keeps_each_runs_first_head(factory) -> None:
     per_run = factory(1, 2, num_tables=10, runs=16, seed=3, head_draw="run")
     per_episode = factory(1, 2, num_tables=10, runs=16, seed=3)

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 import torch
 
-from modules.tabular import q_learning
+from modules.tabular import ImplicitOptimisticQLearning, OptimisticQLearning, q_learning
 from pipeline.config import ConfigError
 from pipeline.tabular_tasks import chain_env
 from recipes import oql_tabular
@@ -150,6 +150,18 @@ def test_episode_steps_sets_the_task_episode_length(env, episode_steps, expected
     assert oql_tabular.make_task(config, batch_size=2, seed=0).max_steps == expected
 
 
+@pytest.mark.parametrize(("form", "agent_type"), [("explicit", OptimisticQLearning),
+                                                  ("implicit", ImplicitOptimisticQLearning)])
+def test_oql_form_picks_the_agent(form, agent_type) -> None:
+    config = oql_tabular.OQLTabularConfig(oql_form=form, seeds=2, eta=3.0)
+    env = oql_tabular.make_task(config, batch_size=2, seed=0)
+    agent = oql_tabular.make_agent("oql", config, env, seed=0)
+    assert type(agent) is agent_type
+    assert isinstance(agent, OptimisticQLearning | ImplicitOptimisticQLearning)
+    assert agent.eta == 3.0
+    assert agent.tables.shape == (2, 10, env.num_states, env.num_actions)
+
+
 def test_config_errors_name_the_problem(tmp_path, capsys) -> None:
     with pytest.raises(ConfigError, match="unknown algos"):
         oql_tabular.OQLTabularConfig(algos=("ql", "dqn"))
@@ -159,6 +171,9 @@ def test_config_errors_name_the_problem(tmp_path, capsys) -> None:
         oql_tabular.OQLTabularConfig(algos=("ql", "ql"))
     with pytest.raises(ConfigError, match="episode_steps must be None or >= 1"):
         oql_tabular.OQLTabularConfig(episode_steps=0)
+    for explicit_only in (dict(ordinary_target="own"), dict(q_e_init=1.0)):
+        with pytest.raises(ConfigError, match="belong to the explicit form of OQL"):
+            oql_tabular.OQLTabularConfig(oql_form="implicit", **explicit_only)
     run_recipe(tmp_path, "--preset", "smoke")
     with pytest.raises(SystemExit) as exit_info:  # no checkpoint, so no --resume
         run_recipe(tmp_path, "--preset", "smoke", "--resume")
