@@ -140,30 +140,26 @@ def test_implicit_oql_with_identical_tables_is_q_learning() -> None:
                                    atol=1e-14)
 
 
-@pytest.mark.parametrize("order", [2, 3])
-def test_implicit_oql_central_moments_scale_by_one_minus_alpha_to_the_n(order: int) -> None:
-    agent = implicit_optimistic_q_learning(6, 3, num_tables=8, runs=4, seed=order, lr=0.3)
-
-    def moment() -> torch.Tensor:  # [R] n-th central moment of cell (2, 1) over the tables
-        cell = agent.tables[:, :, 2, 1]  # [R, M]
-        return ((cell - cell.mean(-1, keepdim=True)) ** order).mean(-1)
-
-    before = moment()
-    for step in range(3):
-        agent.update(torch.full((4,), 2), torch.ones(4, dtype=torch.long),
-                     t([0.0, 1.0, -1.0, 0.5]), torch.tensor([0, 3, 2, 5]),
-                     torch.tensor([False, False, True, False]))
-        torch.testing.assert_close(moment(), before * 0.7 ** (order * (step + 1)),
-                                   rtol=1e-9, atol=1e-14)
-
-
-@pytest.mark.parametrize("order", [2, 3])
-def test_theorem_9_central_moments_scale_by_one_minus_alpha_to_the_n(order: int) -> None:
+def _explicit_oql_with_random_q_e(order: int) -> OptimisticQLearning:
     agent = optimistic_q_learning(6, 3, num_tables=8, runs=4, seed=order, lr=0.3)
     agent.tables[:, 0] = torch.rand(4, 6, 3, generator=torch.Generator().manual_seed(9))
+    return agent
+
+
+def _implicit_oql(order: int) -> ImplicitOptimisticQLearning:
+    return implicit_optimistic_q_learning(6, 3, num_tables=8, runs=4, seed=order, lr=0.3)
+
+
+@pytest.mark.parametrize("order", [2, 3])
+@pytest.mark.parametrize("make_agent", [_explicit_oql_with_random_q_e, _implicit_oql])
+def test_theorem_9_central_moments_scale_by_one_minus_alpha_to_the_n(make_agent,
+                                                                    order: int) -> None:
+    """Explicit OQL's ordinary heads (tables 1..M-1) and all of implicit OQL's tables."""
+    agent = make_agent(order)
+    heads = slice(agent.first_head, None)
 
     def moment() -> torch.Tensor:  # [R] n-th central moment of cell (2, 1) over the heads
-        cell = agent.tables[:, 1:, 2, 1]  # [R, M-1]
+        cell = agent.tables[:, heads, 2, 1]  # [R, M']
         return ((cell - cell.mean(-1, keepdim=True)) ** order).mean(-1)
 
     before = moment()
