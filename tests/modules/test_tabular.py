@@ -110,7 +110,7 @@ def test_oql_terminal_transition_bootstraps_neither_target() -> None:
 
 
 def test_implicit_oql_update_hand_computed() -> None:
-    tables = _oql_tables()  # here three ordinary tables: maxima at state 1 are 0.5, 1, 4
+    tables = _oql_tables()  # read as three tables, none of them Q_E: maxima at state 1 0.5, 1, 4
     agent = ImplicitOptimisticQLearning(tables.clone(), eta=2.0, lr=0.5, gamma=0.5,
                                         generator=torch.Generator().manual_seed(0))
     agent.update(one(0), one(0), t([2.0]), one(1), torch.tensor([False]))
