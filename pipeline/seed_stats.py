@@ -173,7 +173,6 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                        *(paired_stats(table, args.columns, a, b) for a, b in args.paired)],
                       ignore_index=True)
     if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(args.out, stats.to_csv(index=False, float_format="%.4f"))
     print(stats.to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     return stats
