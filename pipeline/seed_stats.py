@@ -10,13 +10,20 @@ A per-seed table has one row per run: one or more columns that name the method (
 with ``std`` the sample standard deviation (ddof 1, undefined for one seed), ``se = std /
 sqrt(n)`` the standard error of the mean and ``seeds`` the seeds read, as ranges (``0-29;31``).
 ``--paired A B`` adds the rows of group ``A - B``: the same statistics of the differences, seed
-by seed, over the seeds both have. ``--seeds`` keeps the given seeds and ranges alone. CLI::
+by seed, over the seeds both have, and ``--paired-only`` keeps those rows alone. ``--seeds``
+keeps the given seeds and ranges alone. CLI::
 
     python -m pipeline.seed_stats results/odqn_acrobot_seeds.csv --by algo \\
         --columns final mean_over_run --paired odqn bdqn \\
         --out results/odqn_acrobot_seeds_stats.csv
 
-prints the table and writes it to ``--out`` when given.
+prints the table and writes it to ``--out`` when given. Several tables, each given as
+``LABEL=PATH``, are read as one: a group's name is then ``LABEL:GROUP``, so that methods run
+in different sweeps pair seed by seed::
+
+    python -m pipeline.seed_stats default=results/odqn_acrobot_seeds.csv \\
+        heads11=results/odqn_acrobot_heads11_seeds.csv --by algo \\
+        --paired heads11:odqn default:odqn --paired-only
 """
 
 from __future__ import annotations
@@ -34,7 +41,7 @@ from pipeline.config import write_text_atomic
 from pipeline.errors import InputError, run_cli
 
 __all__ = ["STATS_COLUMNS", "SeedTableError", "paired_stats", "parse_seeds", "read_seed_table",
-           "seed_ranges", "seed_stats"]
+           "read_seed_tables", "seed_ranges", "seed_stats"]
 
 STATS_COLUMNS = ["group", "column", "n", "mean", "median", "std", "se", "min", "max", "seeds"]
 SEED = "seed"
@@ -76,6 +83,42 @@ def read_seed_table(path: str | Path, by: Sequence[str], columns: Sequence[str])
         pairs = sorted(set(zip(repeated["group"], repeated[SEED], strict=True)))
         raise SeedTableError(f"{path}: a group has a seed twice {pairs}")
     return out
+
+
+def read_seed_tables(specs: Sequence[str], by: Sequence[str],
+                     columns: Sequence[str]) -> pd.DataFrame:
+    """The tables of ``specs`` as one :func:`read_seed_table` table: a lone ``PATH``, or
+    ``LABEL=PATH`` items whose groups are renamed ``LABEL:GROUP``. A spec that names an
+    existing file is a path, even with an ``=`` in it.
+
+    Raises:
+        SeedTableError: if several tables are given without a label each, a label is empty or
+            given twice, or a table cannot be read (see :func:`read_seed_table`).
+    """
+    split = [_split_table_spec(spec) for spec in specs]
+    if len(split) == 1 and split[0][0] is None:
+        return read_seed_table(split[0][1], by, columns)
+    labels = [label for label, _ in split if label is not None]
+    if len(labels) < len(split):
+        raise SeedTableError(f"give each of several tables as LABEL=PATH, got {list(specs)}")
+    repeated = sorted({label for label in labels if labels.count(label) > 1})
+    if repeated:
+        raise SeedTableError(f"the table labels {repeated} are given twice")
+    tables = []
+    for label, (_, path) in zip(labels, split, strict=True):
+        table = read_seed_table(path, by, columns)
+        tables.append(table.assign(group=f"{label}:" + table["group"]))
+    return pd.concat(tables, ignore_index=True)
+
+
+def _split_table_spec(spec: str) -> tuple[str | None, Path]:
+    """``LABEL=PATH`` -> ``(LABEL, PATH)``; a spec without ``=``, or naming a file, is a path."""
+    label, sep, path = spec.partition("=")
+    if not sep or Path(spec).is_file():
+        return None, Path(spec)
+    if not label:
+        raise SeedTableError(f"empty label in {spec!r}; a labelled table is LABEL=PATH")
+    return label, Path(path)
 
 
 def _stats(group: str, column: str, seeds: Iterable[int], values: np.ndarray) -> dict:
@@ -153,7 +196,8 @@ def parse_seeds(specs: Sequence[str]) -> list[int]:
 def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
     parser = argparse.ArgumentParser(prog="python -m pipeline.seed_stats", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("table", type=Path, help="per-seed CSV table")
+    parser.add_argument("tables", nargs="+", metavar="TABLE",
+                        help="per-seed CSV table: PATH, or LABEL=PATH each of several")
     parser.add_argument("--by", nargs="+", default=["algo"],
                         help="columns that name a group (default: algo)")
     parser.add_argument("--columns", nargs="+", default=["final", "mean_over_run"],
@@ -162,16 +206,20 @@ def main(argv: Sequence[str] | None = None) -> pd.DataFrame:
                         help="keep these seeds alone: integers or ranges LO-HI")
     parser.add_argument("--paired", nargs=2, action="append", default=[], metavar=("A", "B"),
                         help="add the statistics of A - B seed by seed (repeatable)")
+    parser.add_argument("--paired-only", action="store_true",
+                        help="write the --paired rows alone, not those of each group")
     parser.add_argument("--out", type=Path, help="write the statistics to this CSV")
     args = parser.parse_args(argv)
-    table = read_seed_table(args.table, args.by, args.columns)
+    if args.paired_only and not args.paired:
+        parser.error("--paired-only needs at least one --paired A B")
+    table = read_seed_tables(args.tables, args.by, args.columns)
     if args.seeds:
         table = table[table[SEED].isin(parse_seeds(args.seeds))]
         if table.empty:
-            raise SeedTableError(f"{args.table} has none of the seeds {args.seeds}")
-    stats = pd.concat([seed_stats(table, args.columns),
-                       *(paired_stats(table, args.columns, a, b) for a, b in args.paired)],
-                      ignore_index=True)
+            raise SeedTableError(f"{' '.join(args.tables)} has none of the seeds {args.seeds}")
+    paired = [paired_stats(table, args.columns, a, b) for a, b in args.paired]
+    groups = [] if args.paired_only else [seed_stats(table, args.columns)]
+    stats = pd.concat([*groups, *paired], ignore_index=True)
     if args.out:
         write_text_atomic(args.out, stats.to_csv(index=False, float_format="%.4f"))
     print(stats.to_string(index=False, float_format=lambda v: f"{v:.2f}"))

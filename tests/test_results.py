@@ -47,27 +47,58 @@ def test_acrobot_seed_table_rows_are_their_metrics_files(table_name):
                 assert abs(getattr(row, column) - value) <= ROUNDING, (name, column)
 
 
-# shipped statistics -> the ``pipeline.seed_stats`` arguments after the table that made them
+# shipped statistics -> the ``pipeline.seed_stats`` arguments that made them, in results/
 WITH_LAST = ["--columns", "final", "mean_over_run", "mean_last_10_evals"]
+BY_HEADS = ["--by", "algo", "num_heads"]
+DEFAULT_ENV_TABLES = ["default=odqn_acrobot_seeds.csv", "heads11=odqn_acrobot_heads11_seeds.csv",
+                      "heads9=odqn_acrobot_bdqn_heads9_seeds.csv"]
+TWO_TORQUE_TABLES = ["default=odqn_acrobot_seeds.csv", "tt=odqn_acrobot_two_torques_seeds.csv",
+                     "tt_heads9=odqn_acrobot_two_torques_bdqn_heads9_seeds.csv",
+                     "tt_heads11=odqn_acrobot_two_torques_odqn_heads11_seeds.csv",
+                     "tt_chi0=odqn_acrobot_two_torques_chi0_seeds.csv"]
+
+
+def pairs(*names: str) -> list[str]:
+    """``--paired A B`` for each two names in turn."""
+    return [arg for a, b in zip(names[::2], names[1::2], strict=True)
+            for arg in ("--paired", a, b)]
+
+
 ACROBOT_STATS = {
-    "odqn_acrobot_seeds": [*WITH_LAST, "--paired", "odqn", "bdqn"],
-    "odqn_acrobot_heads11_seeds": ["--by", "variant"],
-    "odqn_acrobot_bdqn_heads9_seeds": [*WITH_LAST, "--by", "variant"],
-    "odqn_acrobot_two_torques_seeds": [*WITH_LAST, "--paired", "odqn", "bdqn"],
-    "odqn_acrobot_two_torques_bdqn_heads9_seeds": [*WITH_LAST, "--by", "algo", "num_heads"],
-    "odqn_acrobot_two_torques_odqn_heads11_seeds": [*WITH_LAST, "--by", "algo", "num_heads"],
-    "odqn_acrobot_two_torques_chi0_seeds": [*WITH_LAST, "--by", "algo", "chi"],
+    "odqn_acrobot_seeds_stats.csv": ["odqn_acrobot_seeds.csv", *WITH_LAST,
+                                     *pairs("odqn", "bdqn")],
+    "odqn_acrobot_heads11_seeds_stats.csv": ["odqn_acrobot_heads11_seeds.csv", *BY_HEADS],
+    "odqn_acrobot_bdqn_heads9_seeds_stats.csv": ["odqn_acrobot_bdqn_heads9_seeds.csv",
+                                                 *WITH_LAST, *BY_HEADS],
+    "odqn_acrobot_heads_paired_stats.csv": [
+        *DEFAULT_ENV_TABLES, "--paired-only",
+        *pairs("heads11:odqn", "default:odqn", "heads11:odqn", "default:bdqn",
+               "heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn")],
+    "odqn_acrobot_two_torques_seeds_stats.csv": ["odqn_acrobot_two_torques_seeds.csv",
+                                                 *WITH_LAST, *pairs("odqn", "bdqn")],
+    "odqn_acrobot_two_torques_bdqn_heads9_seeds_stats.csv": [
+        "odqn_acrobot_two_torques_bdqn_heads9_seeds.csv", *WITH_LAST, *BY_HEADS],
+    "odqn_acrobot_two_torques_odqn_heads11_seeds_stats.csv": [
+        "odqn_acrobot_two_torques_odqn_heads11_seeds.csv", *WITH_LAST, *BY_HEADS],
+    "odqn_acrobot_two_torques_chi0_seeds_stats.csv": [
+        "odqn_acrobot_two_torques_chi0_seeds.csv", *WITH_LAST, "--by", "algo", "chi"],
+    "odqn_acrobot_two_torques_paired_stats.csv": [
+        *TWO_TORQUE_TABLES, *WITH_LAST, "--paired-only",
+        *pairs("tt:odqn", "default:odqn", "tt:bdqn", "default:bdqn", "tt:dqn", "default:dqn",
+               "tt_heads9:bdqn", "tt:bdqn", "tt_heads9:bdqn", "tt:odqn",
+               "tt_heads11:odqn", "tt:odqn", "tt_heads11:odqn", "tt:bdqn",
+               "tt_chi0:odqn", "tt:odqn", "tt_chi0:odqn", "tt:bdqn")],
 }
 
 
-@pytest.mark.parametrize("table_stem", sorted(ACROBOT_STATS))
-def test_acrobot_seed_stats_are_recomputed_from_the_seed_table(table_stem, tmp_path):
+@pytest.mark.parametrize("stats_name", sorted(ACROBOT_STATS))
+def test_acrobot_seed_stats_are_recomputed_from_the_seed_tables(stats_name, tmp_path,
+                                                                monkeypatch):
+    monkeypatch.chdir(RESULTS)
     out = tmp_path / "stats.csv"
-    seed_stats_main([str(RESULTS / f"{table_stem}.csv"), *ACROBOT_STATS[table_stem],
-                     "--out", str(out)])
-    assert out.read_text() == (RESULTS / f"{table_stem}_stats.csv").read_text()
+    seed_stats_main([*ACROBOT_STATS[stats_name], "--out", str(out)])
+    assert out.read_text() == (RESULTS / stats_name).read_text()
 
 
 def test_every_shipped_seed_statistics_file_is_checked():
-    shipped = {path.name.removesuffix("_stats.csv") for path in RESULTS.glob("*_stats.csv")}
-    assert shipped == set(ACROBOT_STATS)
+    assert {path.name for path in RESULTS.glob("*_stats.csv")} == set(ACROBOT_STATS)

@@ -114,3 +114,43 @@ def test_command_line_reports_a_bad_table_in_one_line(table_csv, capsys):
         seed_stats.run_cli(seed_stats.main, [str(table_csv), "--columns", "best"])
     assert exit_info.value.code == 2
     assert "lacks the columns ['best']" in capsys.readouterr().err
+
+
+def test_labelled_tables_pair_across_tables_seed_by_seed(tmp_path, table_csv):
+    other = tmp_path / "other.csv"
+    pd.DataFrame({"algo": ["a", "a"], "seed": [0, 2], "final": [5.0, 1.0],
+                  "mean_over_run": [0.0, 0.0]}).to_csv(other, index=False)
+    stats = seed_stats.main([f"one={table_csv}", f"two={other}", "--columns", "final",
+                             "--paired", "two:a", "one:a"])
+    assert list(stats.group) == ["one:a", "one:b", "two:a", "two:a - one:a"]
+    # seeds 0 and 2: 5 - 1 = 4, 1 - 6 = -5
+    row = stats_of(stats, "two:a - one:a", "final")
+    assert (row.n, row["mean"], row.seeds) == (2, -0.5, "0;2")
+    assert row["std"] == pytest.approx(math.sqrt(40.5))
+    only = seed_stats.main([f"one={table_csv}", f"two={other}", "--columns", "final",
+                            "--paired", "two:a", "one:a", "--paired-only"])
+    assert list(only.group) == ["two:a - one:a"]
+
+
+def test_a_path_with_an_equals_sign_is_read_as_a_path(tmp_path):
+    path = tmp_path / "algo=a" / "runs.csv"
+    path.parent.mkdir()
+    pd.DataFrame(ROWS).to_csv(path, index=False)
+    stats = seed_stats.main([str(path), "--columns", "final"])
+    assert list(stats.group) == ["a", "b"]
+
+
+@pytest.mark.parametrize("specs, message", [
+    (["{t}", "x={t}"], "give each of several tables as LABEL=PATH"),
+    (["x={t}", "x={t}"], r"labels \['x'\] are given twice"),
+    (["={t}"], "empty label"),
+])
+def test_badly_labelled_tables_are_refused(table_csv, specs, message):
+    with pytest.raises(SeedTableError, match=message):
+        seed_stats.read_seed_tables([s.format(t=table_csv) for s in specs], ["algo"], ["final"])
+
+
+def test_paired_only_without_a_pair_is_refused(table_csv, capsys):
+    with pytest.raises(SystemExit):
+        seed_stats.main([str(table_csv), "--paired-only"])
+    assert "--paired-only needs at least one --paired" in capsys.readouterr().err
