@@ -233,7 +233,7 @@ def plot_learning_curves(
     fig = Figure(figsize=(7, 4.5), layout="constrained")
     ax = fig.add_subplot()
     for group, label, color in zip(runs, labels, series_colors(len(runs)), strict=True):
-        curves = _aligned_curves(group, metric, label)
+        curves = aligned_curves(group, metric, label)
         mean, std, n = curves.mean(axis=1), curves.std(axis=1, ddof=1), curves.shape[1]
         ax.plot(curves.index, mean, label=label, color=color)
         if n > 1:
@@ -265,8 +265,14 @@ def progress(
     return tqdm(iterable, total=total, desc=desc, disable=not enabled, dynamic_ncols=True)
 
 
-def _aligned_curves(group: Sequence[RunLike], metric: str, label: str) -> pd.DataFrame:
-    """The ``metric`` of each run of ``group`` as columns, indexed by the steps all share."""
+def aligned_curves(group: Sequence[RunLike], metric: str, label: str) -> pd.DataFrame:
+    """The ``metric`` of each run of ``group`` as columns, indexed by the steps all share
+    (sorted); ``label`` names the group in errors.
+
+    Raises:
+        ValueError: an empty group, a run without ``metric``, or runs that share no step with
+            a value.
+    """
     if not group:
         raise ValueError(f"group {label!r} has no runs")
     series = [_metric_series(run, metric) for run in group]

@@ -6,6 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from pipeline.curve_stats import main as curve_stats_main
 from pipeline.seed_stats import main as seed_stats_main
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
@@ -100,5 +101,28 @@ def test_acrobot_seed_stats_are_recomputed_from_the_seed_tables(stats_name, tmp_
     assert out.read_text() == (RESULTS / stats_name).read_text()
 
 
-def test_every_shipped_seed_statistics_file_is_checked():
-    assert {path.name for path in RESULTS.glob("*_stats.csv")} == set(ACROBOT_STATS)
+# shipped figures of mean curves -> the ``pipeline.curve_stats`` arguments that made them
+CURVE_WINDOWS = ["--window", "0", "40000", "--window", "75000", "250000", "--above", "-110"]
+ACROBOT_CURVE_STATS = {
+    "odqn_acrobot_seeds_curve_stats.csv": [
+        "DQN=odqn_acrobot_dqn_seed*_metrics.csv", "BDQN=odqn_acrobot_bdqn_seed*_metrics.csv",
+        "ODQN=odqn_acrobot_odqn_seed*_metrics.csv", *CURVE_WINDOWS],
+    "odqn_acrobot_two_torques_seeds_curve_stats.csv": [
+        "DQN=odqn_acrobot_two_torques_dqn_seed*_metrics.csv",
+        "BDQN=odqn_acrobot_two_torques_bdqn_seed*_metrics.csv",
+        "ODQN=odqn_acrobot_two_torques_odqn_seed*_metrics.csv", *CURVE_WINDOWS],
+}
+
+
+@pytest.mark.parametrize("stats_name", sorted(ACROBOT_CURVE_STATS))
+def test_acrobot_curve_figures_are_recomputed_from_the_metrics_files(stats_name, tmp_path,
+                                                                     monkeypatch):
+    monkeypatch.chdir(RESULTS)
+    out = tmp_path / "curve_stats.csv"
+    curve_stats_main([*ACROBOT_CURVE_STATS[stats_name], "--out", str(out)])
+    assert out.read_text() == (RESULTS / stats_name).read_text()
+
+
+def test_every_shipped_statistics_file_is_checked():
+    shipped = {path.name for path in RESULTS.glob("*_stats.csv")}
+    assert shipped == set(ACROBOT_STATS) | set(ACROBOT_CURVE_STATS)
