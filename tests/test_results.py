@@ -1,5 +1,6 @@
 """results/: the shipped per-seed tables agree with the metrics files they summarise, and the
-shipped statistics with what ``pipeline.seed_stats`` computes from those tables."""
+shipped statistics with what ``pipeline.seed_stats`` computes from those tables and
+``pipeline.curve_stats`` from the metrics files."""
 
 from pathlib import Path
 
@@ -92,15 +93,6 @@ ACROBOT_STATS = {
 }
 
 
-@pytest.mark.parametrize("stats_name", sorted(ACROBOT_STATS))
-def test_acrobot_seed_stats_are_recomputed_from_the_seed_tables(stats_name, tmp_path,
-                                                                monkeypatch):
-    monkeypatch.chdir(RESULTS)
-    out = tmp_path / "stats.csv"
-    seed_stats_main([*ACROBOT_STATS[stats_name], "--out", str(out)])
-    assert out.read_text() == (RESULTS / stats_name).read_text()
-
-
 # shipped figures of mean curves -> the ``pipeline.curve_stats`` arguments that made them
 CURVE_WINDOWS = ["--window", "0", "40000", "--window", "75000", "250000", "--above", "-110"]
 ACROBOT_CURVE_STATS = {
@@ -113,16 +105,19 @@ ACROBOT_CURVE_STATS = {
         "ODQN=odqn_acrobot_two_torques_odqn_seed*_metrics.csv", *CURVE_WINDOWS],
 }
 
+SHIPPED_STATS = {**{name: (seed_stats_main, args) for name, args in ACROBOT_STATS.items()},
+                 **{name: (curve_stats_main, args) for name, args in ACROBOT_CURVE_STATS.items()}}
 
-@pytest.mark.parametrize("stats_name", sorted(ACROBOT_CURVE_STATS))
-def test_acrobot_curve_figures_are_recomputed_from_the_metrics_files(stats_name, tmp_path,
-                                                                     monkeypatch):
+
+@pytest.mark.parametrize("stats_name", sorted(SHIPPED_STATS))
+def test_shipped_statistics_are_recomputed_from_what_they_summarise(stats_name, tmp_path,
+                                                                    monkeypatch):
+    main, args = SHIPPED_STATS[stats_name]
     monkeypatch.chdir(RESULTS)
-    out = tmp_path / "curve_stats.csv"
-    curve_stats_main([*ACROBOT_CURVE_STATS[stats_name], "--out", str(out)])
+    out = tmp_path / stats_name
+    main([*args, "--out", str(out)])
     assert out.read_text() == (RESULTS / stats_name).read_text()
 
 
 def test_every_shipped_statistics_file_is_checked():
-    shipped = {path.name for path in RESULTS.glob("*_stats.csv")}
-    assert shipped == set(ACROBOT_STATS) | set(ACROBOT_CURVE_STATS)
+    assert {path.name for path in RESULTS.glob("*_stats.csv")} == set(SHIPPED_STATS)
