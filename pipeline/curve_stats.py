@@ -45,8 +45,7 @@ class CurveStatsError(InputError):
 
 
 def method_files(spec: str) -> tuple[str, list[Path]]:
-    """``LABEL=GLOB`` -> the label and its files, sorted by the first number in their names
-    (the seed) and then by name.
+    """``LABEL=GLOB`` -> the label and its files in natural order (``seed2`` before ``seed10``).
 
     Raises:
         CurveStatsError: if the spec has no label or the glob matches no file.
@@ -57,12 +56,12 @@ def method_files(spec: str) -> tuple[str, list[Path]]:
     files = [Path(name) for name in glob.glob(pattern)]
     if not files:
         raise CurveStatsError(f"no metrics files match {pattern!r} (method {label!r})")
-    return label, sorted(files, key=lambda path: (_first_number(path.name), path.name))
+    return label, sorted(files, key=lambda path: _natural_key(str(path)))
 
 
-def _first_number(name: str) -> int:
-    found = re.search(r"\d+", name)
-    return int(found.group()) if found else -1
+def _natural_key(name: str) -> list[int | str]:
+    """``"seed10.csv"`` -> ``["seed", 10, ".csv"]``: digit runs compare as numbers."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
 
 
 def mean_curve(files: Sequence[Path], metric: str, label: str) -> pd.Series:

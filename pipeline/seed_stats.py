@@ -1,4 +1,4 @@
-"""Statistics over seeds of a per-seed table: the figures that ``results/README.md`` quotes.
+"""Statistics over seeds of per-seed tables: the figures that ``results/README.md`` quotes.
 
 A per-seed table has one row per run: one or more columns that name the method (``algo``,
 ``variant``), a ``seed`` column and the run's figures (``final``, ``mean_over_run``, ...), as
