@@ -76,6 +76,11 @@ ACROBOT_STATS = {
         *DEFAULT_ENV_TABLES, "--paired-only",
         *pairs("heads11:odqn", "default:odqn", "heads11:odqn", "default:bdqn",
                "heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn")],
+    "odqn_acrobot_heads9_paired_stats.csv": [
+        "default=odqn_acrobot_seeds.csv", "heads9=odqn_acrobot_bdqn_heads9_seeds.csv",
+        "--columns", "mean_last_10_evals", "--seeds", "0-29",
+        "--paired-only", *pairs("heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn",
+                                "default:odqn", "default:bdqn")],
     "odqn_acrobot_two_torques_seeds_stats.csv": ["odqn_acrobot_two_torques_seeds.csv",
                                                  *WITH_LAST, *pairs("odqn", "bdqn")],
     "odqn_acrobot_two_torques_bdqn_heads9_seeds_stats.csv": [
