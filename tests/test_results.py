@@ -52,9 +52,10 @@ def test_acrobot_seed_table_rows_are_their_metrics_files(table_name):
 # shipped statistics -> the ``pipeline.seed_stats`` arguments that made them, in results/
 WITH_LAST = ["--columns", "final", "mean_over_run", "mean_last_10_evals"]
 BY_HEADS = ["--by", "algo", "num_heads"]
-DEFAULT_ENV_TABLES = ["default=odqn_acrobot_seeds.csv", "heads11=odqn_acrobot_heads11_seeds.csv",
-                      "heads9=odqn_acrobot_bdqn_heads9_seeds.csv"]
-TWO_TORQUE_TABLES = ["default=odqn_acrobot_seeds.csv", "tt=odqn_acrobot_two_torques_seeds.csv",
+DEFAULT_TABLE = "default=odqn_acrobot_seeds.csv"
+HEADS9_TABLE = "heads9=odqn_acrobot_bdqn_heads9_seeds.csv"
+DEFAULT_ENV_TABLES = [DEFAULT_TABLE, "heads11=odqn_acrobot_heads11_seeds.csv", HEADS9_TABLE]
+TWO_TORQUE_TABLES = [DEFAULT_TABLE, "tt=odqn_acrobot_two_torques_seeds.csv",
                      "tt_heads9=odqn_acrobot_two_torques_bdqn_heads9_seeds.csv",
                      "tt_heads11=odqn_acrobot_two_torques_odqn_heads11_seeds.csv",
                      "tt_chi0=odqn_acrobot_two_torques_chi0_seeds.csv"]
@@ -77,8 +78,7 @@ ACROBOT_STATS = {
         *pairs("heads11:odqn", "default:odqn", "heads11:odqn", "default:bdqn",
                "heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn")],
     "odqn_acrobot_heads9_paired_stats.csv": [
-        "default=odqn_acrobot_seeds.csv", "heads9=odqn_acrobot_bdqn_heads9_seeds.csv",
-        "--columns", "mean_last_10_evals", "--seeds", "0-29",
+        DEFAULT_TABLE, HEADS9_TABLE, "--columns", "mean_last_10_evals", "--seeds", "0-29",
         "--paired-only", *pairs("heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn",
                                 "default:odqn", "default:bdqn")],
     "odqn_acrobot_two_torques_seeds_stats.csv": ["odqn_acrobot_two_torques_seeds.csv",
