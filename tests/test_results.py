@@ -13,7 +13,10 @@ from pipeline.seed_stats import main as seed_stats_main
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 EVAL = "eval/return_mean"
 NUM_FRAMES, NUM_EVALS = 250_000, 100  # Table D.4's run, evaluated every 2500 steps
-LAST, FIRST = 10, 12  # the late and early windows of evaluations the tables average
+LAST, FIRST, LATE = 10, 12, 50  # the windows of evaluations the tables summarise
+# an evaluation (5 episodes) with one episode cut at the 500-step limit averages about -166
+FAILED_BELOW = -140.0
+LATE_COLUMNS = ["mean_last_50_evals", "median_last_50_evals", "failed_last_50_evals"]
 ROUNDING = 0.005  # the tables keep two decimals
 
 # per-seed table -> the metrics file of one of its rows
@@ -33,17 +36,20 @@ ACROBOT_TABLES = {
 @pytest.mark.parametrize("table_name", sorted(ACROBOT_TABLES))
 def test_acrobot_seed_table_rows_are_their_metrics_files(table_name):
     table = pd.read_csv(RESULTS / table_name)
-    assert "mean_last_10_evals" in table, table_name
+    assert {"mean_last_10_evals", *LATE_COLUMNS} <= set(table.columns), table_name
     assert not table.duplicated(["algo", "seed"] if "algo" in table else ["seed"]).any()
     for row in table.itertuples():
         name = ACROBOT_TABLES[table_name].format(algo=getattr(row, "algo", ""), seed=row.seed)
         metrics = pd.read_csv(RESULTS / name)
         returns = metrics[EVAL].dropna()  # [NUM_EVALS]
         assert len(returns) == NUM_EVALS and metrics["step"].iloc[-1] == NUM_FRAMES, name
+        late = returns.iloc[-LATE:]  # [LATE]
         figures = {"final": returns.iloc[-1], "best": returns.max(),
                    "mean_over_run": returns.mean(),
                    "mean_last_10_evals": returns.iloc[-LAST:].mean(),
-                   "mean_first_12_evals": returns.iloc[:FIRST].mean()}
+                   "mean_first_12_evals": returns.iloc[:FIRST].mean(),
+                   "mean_last_50_evals": late.mean(), "median_last_50_evals": late.median(),
+                   "failed_last_50_evals": (late < FAILED_BELOW).sum()}
         for column, value in figures.items():
             if column in table:
                 assert abs(getattr(row, column) - value) <= ROUNDING, (name, column)
@@ -68,7 +74,7 @@ def pairs(*names: str) -> list[str]:
 
 
 ACROBOT_STATS = {
-    "odqn_acrobot_seeds_stats.csv": ["odqn_acrobot_seeds.csv", *WITH_LAST,
+    "odqn_acrobot_seeds_stats.csv": ["odqn_acrobot_seeds.csv", *WITH_LAST, *LATE_COLUMNS,
                                      *pairs("odqn", "bdqn")],
     "odqn_acrobot_heads11_seeds_stats.csv": ["odqn_acrobot_heads11_seeds.csv", *BY_HEADS],
     "odqn_acrobot_bdqn_heads9_seeds_stats.csv": ["odqn_acrobot_bdqn_heads9_seeds.csv",
@@ -78,11 +84,13 @@ ACROBOT_STATS = {
         *pairs("heads11:odqn", "default:odqn", "heads11:odqn", "default:bdqn",
                "heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn")],
     "odqn_acrobot_heads9_paired_stats.csv": [
-        DEFAULT_TABLE, HEADS9_TABLE, "--columns", "mean_last_10_evals", "--seeds", "0-29",
+        DEFAULT_TABLE, HEADS9_TABLE, "--columns", "mean_last_10_evals", *LATE_COLUMNS,
+        "--seeds", "0-29",
         "--paired-only", *pairs("heads9:bdqn", "default:bdqn", "heads9:bdqn", "default:odqn",
                                 "default:odqn", "default:bdqn")],
     "odqn_acrobot_two_torques_seeds_stats.csv": ["odqn_acrobot_two_torques_seeds.csv",
-                                                 *WITH_LAST, *pairs("odqn", "bdqn")],
+                                                 *WITH_LAST, *LATE_COLUMNS,
+                                                 *pairs("odqn", "bdqn")],
     "odqn_acrobot_two_torques_bdqn_heads9_seeds_stats.csv": [
         "odqn_acrobot_two_torques_bdqn_heads9_seeds.csv", *WITH_LAST, *BY_HEADS],
     "odqn_acrobot_two_torques_odqn_heads11_seeds_stats.csv": [
@@ -90,7 +98,7 @@ ACROBOT_STATS = {
     "odqn_acrobot_two_torques_chi0_seeds_stats.csv": [
         "odqn_acrobot_two_torques_chi0_seeds.csv", *WITH_LAST, "--by", "algo", "chi"],
     "odqn_acrobot_two_torques_paired_stats.csv": [
-        *TWO_TORQUE_TABLES, *WITH_LAST, "--paired-only",
+        *TWO_TORQUE_TABLES, *WITH_LAST, *LATE_COLUMNS, "--paired-only",
         *pairs("tt:odqn", "default:odqn", "tt:bdqn", "default:bdqn", "tt:dqn", "default:dqn",
                "tt_heads9:bdqn", "tt:bdqn", "tt_heads9:bdqn", "tt:odqn",
                "tt_heads11:odqn", "tt:odqn", "tt_heads11:odqn", "tt:bdqn",
@@ -126,3 +134,20 @@ def test_shipped_statistics_are_recomputed_from_what_they_summarise(stats_name, 
 
 def test_every_shipped_statistics_file_is_checked():
     assert {path.name for path in RESULTS.glob("*_stats.csv")} == set(SHIPPED_STATS)
+
+
+def test_a_failed_acrobot_evaluation_is_one_episode_cut_at_the_time_limit():
+    """What ``failed_last_50_evals`` counts, as ``results/README.md`` reads it: one of the 5
+    episodes ends at the 500-step limit (-500) and four at about -83, a mean of -166.4 and a
+    spread (``eval/return_std``, ddof 0) of 166.8."""
+    table = pd.read_csv(RESULTS / "odqn_acrobot_seeds.csv")
+    failed = []
+    for row in table[table.algo.isin(["bdqn", "odqn"])].itertuples():
+        name = ACROBOT_TABLES["odqn_acrobot_seeds.csv"].format(algo=row.algo, seed=row.seed)
+        late = pd.read_csv(RESULTS / name).dropna(subset=[EVAL]).iloc[-LATE:]
+        failed.append(late[late[EVAL] < FAILED_BELOW])
+    failed = pd.concat(failed)
+    one_cut = pd.Series([-500.0] + [-83.0] * 4)
+    assert len(failed) == table.loc[table.algo.isin(["bdqn", "odqn"]), "failed_last_50_evals"].sum()
+    assert abs(failed[EVAL].median() - one_cut.mean()) < 3.0
+    assert abs(failed["eval/return_std"].median() - one_cut.std(ddof=0)) < 3.0
