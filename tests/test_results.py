@@ -141,13 +141,14 @@ def test_a_failed_acrobot_evaluation_is_one_episode_cut_at_the_time_limit():
     episodes ends at the 500-step limit (-500) and four at about -83, a mean of -166.4 and a
     spread (``eval/return_std``, ddof 0) of 166.8."""
     table = pd.read_csv(RESULTS / "odqn_acrobot_seeds.csv")
+    ensembles = table[table.algo.isin(["bdqn", "odqn"])]
     failed = []
-    for row in table[table.algo.isin(["bdqn", "odqn"])].itertuples():
+    for row in ensembles.itertuples():
         name = ACROBOT_TABLES["odqn_acrobot_seeds.csv"].format(algo=row.algo, seed=row.seed)
         late = pd.read_csv(RESULTS / name).dropna(subset=[EVAL]).iloc[-LATE:]
         failed.append(late[late[EVAL] < FAILED_BELOW])
     failed = pd.concat(failed)
     one_cut = pd.Series([-500.0] + [-83.0] * 4)
-    assert len(failed) == table.loc[table.algo.isin(["bdqn", "odqn"]), "failed_last_50_evals"].sum()
+    assert len(failed) == ensembles["failed_last_50_evals"].sum()
     assert abs(failed[EVAL].median() - one_cut.mean()) < 3.0
     assert abs(failed["eval/return_std"].median() - one_cut.std(ddof=0)) < 3.0
